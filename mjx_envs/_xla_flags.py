@@ -11,9 +11,9 @@ _FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 
 def ensure_cpu_flags() -> None:
-  flags = os.environ.get("XLA_FLAGS", "")
-  if _FLAG not in flags:
-    os.environ["XLA_FLAGS"] = (flags + " " + _FLAG).strip()
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _FLAG not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " " + _FLAG).strip()
 
 
 ensure_cpu_flags()
