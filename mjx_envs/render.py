@@ -1,0 +1,433 @@
+"""Batched pure-JAX ray caster for small RGB wrist-camera frames.
+
+Why not `mjx.render` / triangles: `mjx.render` needs Warp (GPU only, fixed
+world count, not inside vmap/scan), and triangle rasterisers in JAX scatter or
+sort per pixel. Our scene is a few dozen convex primitives, so we cast one ray
+per pixel analytically and keep the whole frame a dense, fusable computation:
+
+* Every box / convex mesh / plane is an intersection of half-spaces
+  n.x <= c in the geom frame (padded to a fixed plane count). A ray hits it
+  where max(entering t) < min(exiting t). All primary rays share the camera
+  origin, so per (pixel, geom, plane) the work is one 3-dot and one divide.
+* Spheres, ellipsoids, cylinders and capsules are "quadric entries": one
+  diagonal quadric x^T Q x <= 1 intersected with <= 2 cap planes (capsule =
+  cylinder + 2 spheres, as a union).
+* Depth test: the hit depth, plane index and primitive index are packed into
+  one int32 key (non-negative float bits are monotonic), so "nearest hit and
+  which face" is a single integer min over primitives: no argmin/gather over
+  big tables. Depth keeps >= 11 mantissa bits (~0.1 mm at 0.2 m).
+* Shading: Lambert from one directional light + a camera headlight + ambient,
+  per-pixel lookups only into per-env tables of size (num_prims, planes).
+  Optional hard shadows (static flag) cast a second ray per pixel to the light.
+
+`render(tables, params, data)` renders ONE env (vmap over envs); `tables` are
+static numpy, `params` is a per-env pytree (colours, light, camera jitter,
+fovy) so domain randomisation never recompiles.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+# Geoms in these groups or with alpha 0 are collision-only (MuJoCo's default
+# visualiser also hides groups 3..5).
+MAX_VISIBLE_GROUP = 2
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RenderTables:
+    """Static geometry tables built once from an MjModel (identity-hashed)."""
+
+    height: int
+    width: int
+    cam_id: int
+    geom_ids: np.ndarray       # (G,) model geom id of each rendered geom
+    # Polytope primitives (boxes, meshes, planes).
+    poly_geom: np.ndarray      # (Ga,) index into geom_ids
+    poly_n: np.ndarray         # (Ga, P, 3) plane normals, geom frame
+    poly_c: np.ndarray         # (Ga, P) plane offsets (n.x <= c)
+    # Quadric entries (sphere, ellipsoid, cylinder, capsule parts).
+    quad_geom: np.ndarray      # (Gb,) index into geom_ids
+    quad_off: np.ndarray       # (Gb, 3) entry centre in the geom frame
+    quad_q: np.ndarray         # (Gb, 3) diagonal of Q (x^T Q x <= 1)
+    quad_n: np.ndarray         # (Gb, 2, 3) cap planes, entry frame
+    quad_c: np.ndarray         # (Gb, 2)
+    rgb: np.ndarray            # (G, 3) default colours from the model
+    fovy: float
+    znear: float
+    light_dir: np.ndarray      # (3,) default light direction (travel dir)
+    shadows: bool = False
+
+    @property
+    def num_geoms(self) -> int:
+        return int(self.geom_ids.shape[0])
+
+    @property
+    def num_planes(self) -> int:
+        return int(self.poly_n.shape[1])
+
+    @property
+    def num_prims(self) -> int:
+        return int(self.poly_geom.shape[0] + self.quad_geom.shape[0])
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RenderParams:
+    """Per-env dynamic rendering parameters (all leaves are arrays)."""
+
+    rgb: jax.Array            # (G, 3) geom colours in [0, 1]
+    light_dir: jax.Array      # (3,) direction the light travels (world)
+    light_diffuse: jax.Array  # (3,) directional light colour
+    head_diffuse: jax.Array   # (3,) headlight (at the camera) colour
+    ambient: jax.Array        # (3,)
+    cam_pos: jax.Array        # (3,) camera position offset, camera frame
+    cam_rot: jax.Array        # (3,) axis-angle orientation offset, camera frame
+    fovy: jax.Array           # () vertical field of view, degrees
+
+
+def default_render_params(tables: RenderTables) -> RenderParams:
+    """Params that reproduce the model's colours and camera."""
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    return RenderParams(
+        rgb=f32(tables.rgb),
+        light_dir=f32(tables.light_dir),
+        light_diffuse=f32([0.6, 0.6, 0.6]),
+        head_diffuse=f32([0.3, 0.3, 0.3]),
+        ambient=f32([0.15, 0.15, 0.15]),
+        cam_pos=f32(np.zeros(3)),
+        cam_rot=f32(np.zeros(3)),
+        fovy=f32(tables.fovy),
+    )
+
+
+# ----------------------------------------------------------------------------
+# Table construction (numpy, once per model).
+
+def _box_planes(half):
+    n = np.concatenate([np.eye(3), -np.eye(3)])
+    c = np.concatenate([half, half])
+    return n, c
+
+
+def _mesh_planes(model: mujoco.MjModel, mesh_id: int):
+    """Unique face planes of a convex mesh (coplanar triangles merged)."""
+    va, vn = model.mesh_vertadr[mesh_id], model.mesh_vertnum[mesh_id]
+    fa, fn = model.mesh_faceadr[mesh_id], model.mesh_facenum[mesh_id]
+    v = np.asarray(model.mesh_vert[va:va + vn], np.float64)
+    f = np.asarray(model.mesh_face[fa:fa + fn])
+    centre = v.mean(0)
+    planes = []
+    for tri in f:
+        a, b, c = v[tri]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n)
+        if norm < 1e-12:
+            continue
+        n = n / norm
+        d = float(n @ a)
+        if d < float(n @ centre):  # orient outwards
+            n, d = -n, -d
+        if not any(np.allclose(n, pn, atol=1e-5) and abs(d - pd) < 1e-6
+                   for pn, pd in planes):
+            planes.append((n, d))
+    return np.array([p[0] for p in planes]), np.array([p[1] for p in planes])
+
+
+def _visible(model: mujoco.MjModel, g: int) -> bool:
+    if model.geom_group[g] > MAX_VISIBLE_GROUP:
+        return False
+    return _geom_rgba(model, g)[3] > 0
+
+
+def _geom_rgba(model: mujoco.MjModel, g: int) -> np.ndarray:
+    mat = model.geom_matid[g]
+    return np.asarray(model.mat_rgba[mat] if mat >= 0 else model.geom_rgba[g])
+
+
+def build_render_tables(model: mujoco.MjModel, camera: str | int = 0,
+                        height: int = 96, width: int = 96,
+                        shadows: bool = False,
+                        plane_extent: float = 10.0) -> RenderTables:
+    """Collects visible geoms as half-space polytopes and quadric entries."""
+    if isinstance(camera, str):
+        cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if cam_id < 0:
+            raise ValueError(f"no camera named {camera!r}")
+    else:
+        cam_id = int(camera)
+    T = mujoco.mjtGeom
+    geom_ids, rgb = [], []
+    polys, quads = [], []  # (render index, n, c) / (render index, off, q, n, c)
+    z_caps = lambda h: (np.array([[0, 0, 1.0], [0, 0, -1.0]]), np.array([h, h]))
+    no_caps = (np.zeros((2, 3)), np.ones(2))
+    for g in range(model.ngeom):
+        if not _visible(model, g):
+            continue
+        t, s = model.geom_type[g], np.asarray(model.geom_size[g], np.float64)
+        k = len(geom_ids)
+        if t == T.mjGEOM_BOX:
+            polys.append((k, *_box_planes(s)))
+        elif t == T.mjGEOM_MESH:
+            polys.append((k, *_mesh_planes(model, model.geom_dataid[g])))
+        elif t == T.mjGEOM_PLANE:
+            sx = s[0] if s[0] > 0 else plane_extent
+            sy = s[1] if s[1] > 0 else plane_extent
+            n = np.array([[0, 0, 1.0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]])
+            polys.append((k, n, np.array([0.0, sx, sx, sy, sy])))
+        elif t == T.mjGEOM_SPHERE:
+            quads.append((k, np.zeros(3), np.full(3, 1 / s[0] ** 2), *no_caps))
+        elif t == T.mjGEOM_ELLIPSOID:
+            quads.append((k, np.zeros(3), 1 / s[:3] ** 2, *no_caps))
+        elif t == T.mjGEOM_CYLINDER:
+            quads.append((k, np.zeros(3), np.array([1, 1, 0]) / s[0] ** 2, *z_caps(s[1])))
+        elif t == T.mjGEOM_CAPSULE:
+            r, h = s[0], s[1]
+            quads.append((k, np.zeros(3), np.array([1, 1, 0]) / r ** 2, *z_caps(h)))
+            for z in (h, -h):
+                quads.append((k, np.array([0, 0, z]), np.full(3, 1 / r ** 2), *no_caps))
+        else:
+            continue  # heightfields, SDFs: not in our scenes
+        geom_ids.append(g)
+        rgb.append(_geom_rgba(model, g)[:3])
+    P = max([len(c) for _, _, c in polys], default=1)
+    poly_n = np.zeros((len(polys), P, 3))
+    poly_c = np.ones((len(polys), P))  # padding: 0.x <= 1, never binds
+    for i, (_, n, c) in enumerate(polys):
+        poly_n[i, :len(c)], poly_c[i, :len(c)] = n, c
+    light_dir = np.array([0.0, 0.0, -1.0])
+    if model.nlight:
+        light_dir = np.asarray(model.light_dir[0], np.float64)
+    f32 = lambda x, shape: np.asarray(x, np.float32).reshape(shape)
+    Gb = len(quads)
+    return RenderTables(
+        height=height, width=width, cam_id=cam_id,
+        geom_ids=np.asarray(geom_ids, np.int32),
+        poly_geom=np.asarray([p[0] for p in polys], np.int32),
+        poly_n=poly_n.astype(np.float32), poly_c=poly_c.astype(np.float32),
+        quad_geom=np.asarray([q[0] for q in quads], np.int32),
+        quad_off=f32([q[1] for q in quads], (Gb, 3)),
+        quad_q=f32([q[2] for q in quads], (Gb, 3)),
+        quad_n=f32([q[3] for q in quads], (Gb, 2, 3)),
+        quad_c=f32([q[4] for q in quads], (Gb, 2)),
+        rgb=f32(rgb, (len(rgb), 3)),
+        fovy=float(model.cam_fovy[cam_id]),
+        znear=float(model.vis.map.znear * model.stat.extent),
+        light_dir=(light_dir / np.linalg.norm(light_dir)).astype(np.float32),
+        shadows=shadows,
+    )
+
+
+# ----------------------------------------------------------------------------
+# Ray casting (jax).
+
+def _bit_widths(tables: RenderTables):
+    pb = int(np.ceil(np.log2(tables.num_planes + 2)))  # planes + quadric code
+    gb = int(np.ceil(np.log2(tables.num_prims + 1)))
+    if pb + gb > 12:
+        raise ValueError(f"{tables.num_prims} prims x {tables.num_planes} planes "
+                         "leave too few depth bits in the packed key")
+    return pb, gb
+
+
+def _rodrigues(aa: jax.Array) -> jax.Array:
+    """Rotation matrix of an axis-angle vector (safe at zero)."""
+    th2 = jnp.sum(aa * aa)
+    th = jnp.sqrt(th2 + 1e-24)
+    k = jnp.array([[0.0, -aa[2], aa[1]], [aa[2], 0.0, -aa[0]], [-aa[1], aa[0], 0.0]])
+    small = th2 < 1e-12
+    a = jnp.where(small, 1.0 - th2 / 6, jnp.sin(th) / th)
+    b = jnp.where(small, 0.5 - th2 / 24, (1 - jnp.cos(th)) / (th2 + 1e-24))
+    return jnp.eye(3) + a * k + b * (k @ k)
+
+
+def _poses(tables: RenderTables, data: Any):
+    """World frames of polytopes and quadric entries, from data."""
+    xpos = jnp.reshape(data.geom_xpos, (-1, 3))
+    xmat = jnp.reshape(data.geom_xmat, (-1, 3, 3))
+    gid = tables.geom_ids
+    pa = gid[tables.poly_geom] if tables.poly_geom.size else None
+    qa = gid[tables.quad_geom] if tables.quad_geom.size else None
+    poly = None
+    if pa is not None:
+        R, p = xmat[pa], xpos[pa]
+        n_w = jnp.einsum("gij,gpj->gpi", R, tables.poly_n)
+        c_w = tables.poly_c + jnp.einsum("gpi,gi->gp", n_w, p)
+        poly = (n_w, c_w)                       # world: n_w.x <= c_w
+    quad = None
+    if qa is not None:
+        R = xmat[qa]
+        centre = xpos[qa] + jnp.einsum("gij,gj->gi", R, tables.quad_off)
+        quad = (R, centre)
+    return poly, quad
+
+
+def _poly_hits(n_w, c_w, o, d, pb):
+    """Entering key (max over planes, plane id packed) and exit t per prim.
+
+    o: (M, 3) or (3,) origins, d: (M, 3) or (3,) directions; result (M, Ga).
+    """
+    denom = jnp.einsum("...i,gpi->...gp", d, n_w)
+    num = c_w - jnp.einsum("...i,gpi->...gp", o, n_w)
+    if num.ndim < denom.ndim:
+        num = num[None]
+    safe = jnp.where(denom == 0, 1.0, denom)
+    t = num / safe
+    t_enter = jnp.where(denom < 0, jnp.maximum(t, 0.0), 0.0)
+    pid = jnp.arange(n_w.shape[1], dtype=jnp.int32)
+    low = (1 << pb) - 1
+    key = (jax.lax.bitcast_convert_type(t_enter, jnp.int32) & ~low) | pid
+    t_exit = jnp.where(denom > 0, t, jnp.where((denom == 0) & (num < 0), -1.0, jnp.inf))
+    return jnp.max(key, axis=-1), jnp.min(t_exit, axis=-1)
+
+
+def _quad_hits(tables, R, centre, o, d, pb):
+    """Same as `_poly_hits` for quadric entries (quadric surface = code P)."""
+    o_l = jnp.einsum("...i,gij->...gj", o, R) - jnp.einsum("gi,gij->gj", centre, R)
+    d_l = jnp.einsum("...i,gij->...gj", d, R)
+    if o_l.ndim < d_l.ndim:
+        o_l = jnp.broadcast_to(o_l, d_l.shape)
+    if d_l.ndim < o_l.ndim:
+        d_l = jnp.broadcast_to(d_l, o_l.shape)
+    q = tables.quad_q
+    A = jnp.sum(q * d_l * d_l, -1)
+    B = 2 * jnp.sum(q * o_l * d_l, -1)
+    C = jnp.sum(q * o_l * o_l, -1) - 1
+    disc = B * B - 4 * A * C
+    ok = (A > 1e-12) & (disc >= 0)
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    inv = 1.0 / jnp.where(ok, 2 * A, 1.0)
+    axial_in = (A <= 1e-12) & (C <= 0)  # along a cylinder's axis, inside it
+    q0 = jnp.where(ok, (-B - sq) * inv, jnp.where(axial_in, -jnp.inf, jnp.inf))
+    q1 = jnp.where(ok, (-B + sq) * inv, jnp.where(axial_in, jnp.inf, -jnp.inf))
+    # Cap planes in the entry frame.
+    denom = jnp.einsum("...gi,gpi->...gp", d_l, tables.quad_n)
+    num = tables.quad_c - jnp.einsum("...gi,gpi->...gp", o_l, tables.quad_n)
+    safe = jnp.where(denom == 0, 1.0, denom)
+    t = num / safe
+    t_enter = jnp.where(denom < 0, jnp.maximum(t, 0.0), 0.0)
+    t_exit = jnp.where(denom > 0, t, jnp.where((denom == 0) & (num < 0), -1.0, jnp.inf))
+    low = (1 << pb) - 1
+    qcode = low  # reserved plane code for "quadric surface"
+    cap_key = (jax.lax.bitcast_convert_type(t_enter, jnp.int32) & ~low) | jnp.arange(2)
+    cap_key = jnp.max(cap_key, -1)
+    q_key = (jax.lax.bitcast_convert_type(jnp.maximum(q0, 0.0), jnp.int32) & ~low) | qcode
+    key = jnp.maximum(cap_key, q_key)
+    return key, jnp.minimum(jnp.min(t_exit, -1), q1)
+
+
+def _nearest(tables, poly, quad, o, d, znear):
+    """Packed key of the nearest hit per ray (int32 max = background)."""
+    pb, gb = _bit_widths(tables)
+    keys = []
+    prim0 = 0
+    if poly is not None:
+        k_in, t_out = _poly_hits(*poly, o, d, pb)
+        keys.append((k_in, t_out, prim0))
+        prim0 += poly[0].shape[0]
+    if quad is not None:
+        k_in, t_out = _quad_hits(tables, *quad, o, d, pb)
+        keys.append((k_in, t_out, prim0))
+    lowmask = (1 << (pb + gb)) - 1
+    best = None
+    for k_in, t_out, start in keys:
+        t_in = jax.lax.bitcast_convert_type(k_in & ~lowmask, jnp.float32)
+        hit = (t_in < t_out) & (t_in >= znear)
+        prim = jnp.arange(start, start + k_in.shape[-1], dtype=jnp.int32)
+        key = (k_in & ~lowmask) | (prim << pb) | (k_in & ((1 << pb) - 1))
+        key = jnp.where(hit, key, jnp.iinfo(jnp.int32).max)
+        m = jnp.min(key, axis=-1)
+        best = m if best is None else jnp.minimum(best, m)
+    return best
+
+
+def _any_hit(tables, poly, quad, o, d, eps):
+    """Whether each ray (o per pixel, shared d) hits anything beyond eps."""
+    pb, _ = _bit_widths(tables)
+    blocked = jnp.zeros(o.shape[:-1], bool)
+    for hits, part in ((lambda: _poly_hits(*poly, o, d, pb), poly),
+                       (lambda: _quad_hits(tables, *quad, o, d, pb), quad)):
+        if part is None:
+            continue
+        k_in, t_out = hits()
+        t_in = jax.lax.bitcast_convert_type(k_in & ~((1 << pb) - 1), jnp.float32)
+        blocked |= jnp.any((jnp.maximum(t_in, eps) < t_out), axis=-1)
+    return blocked
+
+
+def _camera(tables: RenderTables, params: RenderParams, data: Any):
+    cam_pos = jnp.reshape(data.cam_xpos, (-1, 3))[tables.cam_id]
+    cam_mat = jnp.reshape(data.cam_xmat, (-1, 3, 3))[tables.cam_id]
+    o = cam_pos + cam_mat @ params.cam_pos
+    Rc = cam_mat @ _rodrigues(params.cam_rot)
+    H, W = tables.height, tables.width
+    th = jnp.tan(jnp.deg2rad(params.fovy) / 2)
+    u = (2 * (np.arange(W) + 0.5) / W - 1) * (W / H)
+    v = 1 - 2 * (np.arange(H) + 0.5) / H
+    uu, vv = np.meshgrid(u, v)            # row 0 = top of the image
+    d_cam = jnp.stack([uu.ravel() * th, vv.ravel() * th,
+                       -jnp.ones(H * W)], -1)  # z = -1: t is view depth
+    return o, d_cam @ Rc.T
+
+
+def render_with_segmentation(tables: RenderTables, params: RenderParams,
+                             data: Any):
+    """(uint8 (H, W, 3) RGB, int32 (H, W) model geom id or -1) for one env."""
+    H, W = tables.height, tables.width
+    pb, gb = _bit_widths(tables)
+    poly, quad = _poses(tables, data)
+    o, d = _camera(tables, params, data)
+    key = _nearest(tables, poly, quad, o, d, tables.znear)   # (HW,)
+    bg = key == jnp.iinfo(jnp.int32).max
+    plane = key & ((1 << pb) - 1)
+    prim = jnp.where(bg, 0, (key >> pb) & ((1 << gb) - 1))
+    depth = jax.lax.bitcast_convert_type(key & ~((1 << (pb + gb)) - 1), jnp.float32)
+    x = o + depth[:, None] * d
+
+    prim_geom = jnp.asarray(np.concatenate([tables.poly_geom, tables.quad_geom]))
+    ridx = prim_geom[prim]                                     # render index
+    Ga = tables.poly_geom.shape[0]
+    normal = jnp.zeros((H * W, 3))
+    if poly is not None:
+        n_tab = jnp.concatenate([poly[0], jnp.zeros((Ga, 1, 3))], 1)
+        n_tab = n_tab.reshape(-1, 3)
+        pi = jnp.clip(prim, 0, Ga - 1) * (tables.num_planes + 1)
+        pi = pi + jnp.minimum(plane, tables.num_planes)
+        normal = n_tab[pi]
+    if quad is not None:
+        R, centre = quad
+        e = jnp.clip(prim - Ga, 0, R.shape[0] - 1)
+        Re = R[e]
+        xl = jnp.einsum("mi,mij->mj", x - centre[e], Re)
+        is_q = plane == (1 << pb) - 1
+        caps = jnp.asarray(tables.quad_n)[e, jnp.minimum(plane, 1)]
+        nl = jnp.where(is_q[:, None], jnp.asarray(tables.quad_q)[e] * xl, caps)
+        nq = jnp.einsum("mij,mj->mi", Re, nl)
+        normal = jnp.where((prim >= Ga)[:, None], nq, normal)
+    normal = normal / jnp.maximum(jnp.linalg.norm(normal, axis=-1, keepdims=True), 1e-9)
+
+    L = params.light_dir / jnp.linalg.norm(params.light_dir)
+    lam = jnp.maximum(-normal @ L, 0.0)
+    if tables.shadows:
+        eps = 1e-4
+        lit = ~_any_hit(tables, poly, quad, x + eps * normal, -L, eps)
+        lam = jnp.where(lit, lam, 0.0)
+    view = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+    head = jnp.maximum(-jnp.sum(normal * view, -1), 0.0)
+    light = (params.ambient + lam[:, None] * params.light_diffuse
+             + head[:, None] * params.head_diffuse)
+    rgb = params.rgb[ridx] * light
+    rgb = jnp.where(bg[:, None], 0.0, rgb)
+    img = jnp.clip(jnp.round(rgb * 255), 0, 255).astype(jnp.uint8)
+    seg = jnp.where(bg, -1, jnp.asarray(tables.geom_ids)[ridx])
+    return img.reshape(H, W, 3), seg.reshape(H, W)
+
+
+def render(tables: RenderTables, params: RenderParams, data: Any) -> jax.Array:
+    """uint8 (H, W, 3) RGB frame of one env; vmap over envs."""
+    return render_with_segmentation(tables, params, data)[0]
