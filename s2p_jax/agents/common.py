@@ -1,0 +1,281 @@
+"""Building blocks shared by DrQ-v2 and S2P-DrQ-v2 (and later the SAC family).
+
+The agent is written for F observation streams, each with its own actor and
+its own critic (a trunk shared by `num_q` Q heads, as DrQ-v2), and ONE shared
+encoder. With F = 1 it is DrQ-v2; with F = 2 it is S2P-DrQ-v2 (SPEC.md s5):
+
+  y   = R_n + disc_n * sum_s min_k Qbar_{s,k}(h'_s, a~'_s)
+  L_Q = sum_k mean_B (sum_s Q_{s,k}(h_s, a_s) - y)^2
+  L_pi = -mean_B sum_s min_k Q_{s,k}(sg(h_s), a~_s)
+
+The F critics are stacked along a leading stream axis (actions zero-padded
+to the widest stream; padded inputs get zero gradient, so this is the same
+function as an unpadded head) and evaluated with one jax.vmap: for S2P the
+four Q heads are params of shape (2 streams, 2 heads, ...).
+
+`step` everywhere is the global count of ENV FRAMES (env steps summed over
+envs; one S2P decision or one DrQ-v2 AR-2 decision is 2 frames): the stddev
+schedule linear(1.0, 0.1, 30000) and the uniform-exploration phase count it.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from s2p_jax import augment, replay as replay_lib
+from s2p_jax.networks import Actor, Critic, Encoder
+
+
+@dataclasses.dataclass(frozen=True)
+class DrQV2Config:
+    """Hyperparameters, paper defaults (appendix table; DrQ-v2 where silent)."""
+
+    gamma: float = 0.99
+    nstep: int = 3
+    batch_size: int = 256
+    lr: float = 1e-4
+    tau: float = 0.01                                   # Polyak rate of the target critic
+    stddev_schedule: tuple = (1.0, 0.1, 30000.0)        # linear(init, final, frames)
+    stddev_clips: tuple = (0.3, 0.3)                    # c per stream (c_loc, c_ins)
+    utd: int = 2                                        # updates per collected transition
+    num_expl_frames: int = 4000                         # uniform actions first (DrQ-v2: 2000 steps x AR 2)
+    aug_pad: int = 4
+    channels: tuple = (32, 64, 128, 256)
+    feature_dim: int = 64
+    hidden_dims: tuple = (1024, 1024)
+    num_q: int = 2                                      # Q heads per stream
+    conv_dtype: str = "float32"                         # "bfloat16" to measure
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentSpec:
+    """What the agent needs to know about the env, plus its config."""
+
+    obs_shape: tuple            # one stream's frame stack (S, H, W, 3)
+    action_dims: tuple          # per stream, e.g. (4, 1) for S2P unconstrained
+    config: DrQV2Config = DrQV2Config()
+
+    @property
+    def num_streams(self) -> int:
+        return len(self.action_dims)
+
+    @property
+    def action_dim(self) -> int:
+        return sum(self.action_dims)
+
+    def replay_config(self, num_envs: int, capacity_per_env: int) -> replay_lib.ReplayConfig:
+        return replay_lib.ReplayConfig(
+            num_envs=num_envs, capacity_per_env=capacity_per_env,
+            action_dim=self.action_dim, frame_shape=tuple(self.obs_shape[1:]),
+            num_streams=self.num_streams, stack=self.obs_shape[0])
+
+
+@struct.dataclass
+class AgentState:
+    params: Any            # {'encoder', 'actor': tuple per stream, 'critic': stacked (F, ...)}
+    target_critic: Any     # Polyak copy of params['critic']
+    critic_opt: Any        # Adam state over {'encoder', 'critic'}
+    actor_opt: Any         # Adam state over params['actor']
+    spec: AgentSpec = struct.field(pytree_node=False)
+
+
+# ------------------------------------------------------------------ modules
+
+def modules(spec: AgentSpec):
+    c = spec.config
+    enc = Encoder(tuple(c.channels), c.conv_dtype)
+    actors = tuple(Actor(a, c.feature_dim, tuple(c.hidden_dims)) for a in spec.action_dims)
+    critic = Critic(c.feature_dim, tuple(c.hidden_dims), c.num_q)
+    return enc, actors, critic
+
+
+def linear_schedule(sched: tuple, step) -> jnp.ndarray:
+    """DrQ-v2 `linear(init, final, duration)` evaluated at `step` frames."""
+    init, final, duration = sched
+    mix = jnp.clip(jnp.asarray(step, jnp.float32) / duration, 0.0, 1.0)
+    return (1.0 - mix) * init + mix * final
+
+
+def clipped_noise_action(rng, mu, std, clip):
+    """DrQ-v2 TruncatedNormal.sample(clip): mu + clip(std*N, -c, c), clamped to
+    (-1, 1) with a straight-through gradient."""
+    eps = jnp.clip(std * jax.random.normal(rng, mu.shape), -clip, clip)
+    x = mu + eps
+    clamped = jnp.clip(x, -1.0 + 1e-6, 1.0 - 1e-6)
+    return x + jax.lax.stop_gradient(clamped - x)
+
+
+def pad_action(a, width: int):
+    return jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, width - a.shape[-1])])
+
+
+def split_action(spec: AgentSpec, action):
+    """(..., A_total) -> tuple of per-stream actions."""
+    out, i = [], 0
+    for d in spec.action_dims:
+        out.append(action[..., i:i + d])
+        i += d
+    return tuple(out)
+
+
+def encode(spec: AgentSpec, enc_params, obs):
+    """obs (..., S, H, W, 3) uint8 -> (..., repr)."""
+    return modules(spec)[0].apply({"params": enc_params}, obs)
+
+
+def critic_q(spec: AgentSpec, critic_params, h, actions):
+    """Q of every stream and head: h (B, F, repr), actions per stream -> (F, K, B)."""
+    critic = modules(spec)[2]
+    a_max = max(spec.action_dims)
+    a = jnp.stack([pad_action(x, a_max) for x in actions])          # (F, B, A_max)
+    hs = jnp.moveaxis(h, 1, 0)                                        # (F, B, repr)
+    return jax.vmap(lambda p, hh, aa: critic.apply({"params": p}, hh, aa))(critic_params, hs, a)
+
+
+def actor_mu(spec: AgentSpec, actor_params, stream: int, h):
+    return modules(spec)[1][stream].apply({"params": actor_params[stream]}, h)
+
+
+def polyak(target, online, tau: float):
+    return jax.tree.map(lambda t, o: t + tau * (o - t), target, online)
+
+
+# ------------------------------------------------------------------ protocol
+
+def init(rng: jax.Array, spec: AgentSpec) -> AgentState:
+    enc, actors, critic = modules(spec)
+    k_enc, k_act, k_crit = jax.random.split(rng, 3)
+    dummy = jnp.zeros((1, *spec.obs_shape), jnp.uint8)
+    enc_params = enc.init(k_enc, dummy)["params"]
+    repr_dim = enc.apply({"params": enc_params}, dummy).shape[-1]
+    h = jnp.zeros((1, repr_dim))
+    actor_params = tuple(a.init(k, h)["params"]
+                         for a, k in zip(actors, jax.random.split(k_act, len(actors))))
+    a0 = jnp.zeros((1, max(spec.action_dims)))
+    critic_params = jax.vmap(lambda k: critic.init(k, h, a0)["params"])(
+        jax.random.split(k_crit, spec.num_streams))
+    params = {"encoder": enc_params, "actor": actor_params, "critic": critic_params}
+    opt = optax.adam(spec.config.lr)
+    return AgentState(
+        params=params, target_critic=critic_params,
+        critic_opt=opt.init({"encoder": enc_params, "critic": critic_params}),
+        actor_opt=opt.init(actor_params), spec=spec)
+
+
+def act(state: AgentState, obs, stream: int, rng, step, explore):
+    """Action of policy `stream` for a batch of one stream's obs (N, S, H, W, 3).
+
+    Exploration as DrQ-v2's act: mean + N(0, sigma(step)^2) unclipped, clamped
+    to [-1, 1]; uniform in [-1, 1] while step < num_expl_frames. `explore`
+    may be a Python or a traced bool.
+    """
+    spec, c = state.spec, state.spec.config
+    h = encode(spec, state.params["encoder"], obs)
+    mu = actor_mu(spec, state.params["actor"], stream, h)
+    k_n, k_u = jax.random.split(rng)
+    std = linear_schedule(c.stddev_schedule, step)
+    noisy = jnp.clip(mu + std * jax.random.normal(k_n, mu.shape), -1.0, 1.0)
+    uniform = jax.random.uniform(k_u, mu.shape, minval=-1.0, maxval=1.0)
+    noisy = jnp.where(jnp.asarray(step) < c.num_expl_frames, uniform, noisy)
+    return jnp.where(jnp.asarray(explore), noisy, mu)
+
+
+def augment_obs(rng, obs, pad: int):
+    """Independent random shift per (sample, stream): obs (B, F, S, H, W, 3)."""
+    b, f = obs.shape[:2]
+    flat = obs.reshape((b * f, *obs.shape[2:]))
+    return augment.random_shift(rng, flat, pad).reshape(obs.shape)
+
+
+def td_target(spec: AgentSpec, params, target_critic, h_next, reward, discount, rng, std):
+    """y = R_n + disc_n * sum_s min_k Qbar_{s,k}(h'_s, a~'_s) (no gradient)."""
+    c = spec.config
+    keys = jax.random.split(rng, spec.num_streams)
+    a_next = tuple(
+        clipped_noise_action(keys[s], actor_mu(spec, params["actor"], s, h_next[:, s]),
+                             std, c.stddev_clips[s])
+        for s in range(spec.num_streams))
+    q_next = critic_q(spec, target_critic, h_next, a_next)           # (F, K, B)
+    return jax.lax.stop_gradient(reward + discount * q_next.min(axis=1).sum(axis=0))
+
+
+def critic_loss(spec: AgentSpec, critic_params, h, actions, y):
+    """sum_k mean_B (sum_s Q_{s,k}(h_s, a_s) - y)^2."""
+    q = critic_q(spec, critic_params, h, actions).sum(axis=0)         # (K, B)
+    return jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1)), q
+
+
+def actor_loss(spec: AgentSpec, actor_params, critic_params, h, rng, std):
+    """-mean_B sum_s min_k Q_{s,k}(h_s, a~_s); h is already stop-gradient."""
+    c = spec.config
+    keys = jax.random.split(rng, spec.num_streams)
+    a = tuple(clipped_noise_action(keys[s], actor_mu(spec, actor_params, s, h[:, s]),
+                                   std, c.stddev_clips[s])
+              for s in range(spec.num_streams))
+    q = critic_q(spec, critic_params, h, a)                           # (F, K, B)
+    return -jnp.mean(q.min(axis=1).sum(axis=0))
+
+
+def update(state: AgentState, batch: replay_lib.Batch, rng, step):
+    """One DrQ-v2 update: augment -> critic(+encoder) step -> actor step -> Polyak.
+
+    Order and gradient flow follow drqv2.py: the target uses the online
+    encoder (no grad) and the current actor; the actor step uses the features
+    computed before the critic step (detached) and the updated critic.
+    """
+    spec, c = state.spec, state.spec.config
+    opt = optax.adam(c.lr)
+    k_aug, k_aug2, k_tgt, k_act = jax.random.split(rng, 4)
+    obs = augment_obs(k_aug, batch.obs, c.aug_pad)
+    next_obs = augment_obs(k_aug2, batch.next_obs, c.aug_pad)
+    std = linear_schedule(c.stddev_schedule, step)
+    actions = split_action(spec, batch.action)
+
+    params = state.params
+    h_next = jax.lax.stop_gradient(encode(spec, params["encoder"], next_obs))
+    y = td_target(spec, params, state.target_critic, h_next, batch.reward,
+                  batch.discount, k_tgt, std)
+
+    def c_loss(p):
+        h = encode(spec, p["encoder"], obs)
+        loss, q = critic_loss(spec, p["critic"], h, actions, y)
+        return loss, (h, q)
+
+    cp = {"encoder": params["encoder"], "critic": params["critic"]}
+    (l_q, (h, q)), g = jax.value_and_grad(c_loss, has_aux=True)(cp)
+    upd, critic_opt = opt.update(g, state.critic_opt, cp)
+    cp = optax.apply_updates(cp, upd)
+
+    h = jax.lax.stop_gradient(h)
+    l_pi, ga = jax.value_and_grad(
+        lambda ap: actor_loss(spec, ap, cp["critic"], h, k_act, std))(params["actor"])
+    upd, actor_opt = opt.update(ga, state.actor_opt, params["actor"])
+    actor_params = optax.apply_updates(params["actor"], upd)
+
+    new = state.replace(
+        params={"encoder": cp["encoder"], "actor": actor_params, "critic": cp["critic"]},
+        target_critic=polyak(state.target_critic, cp["critic"], c.tau),
+        critic_opt=critic_opt, actor_opt=actor_opt)
+    metrics = {"critic_loss": l_q, "actor_loss": l_pi, "critic_q": q.mean(),
+               "critic_target_q": y.mean(), "batch_reward": batch.reward.mean(),
+               "stddev": std}
+    return new, metrics
+
+
+def update_many(state: AgentState, replay: replay_lib.ReplayState, rng, step,
+                num_updates: int):
+    """lax.scan of (sample -> update) num_updates times; metrics averaged."""
+    c = state.spec.config
+
+    def body(s, key):
+        k_s, k_u = jax.random.split(key)
+        batch = replay_lib.sample(replay, k_s, c.batch_size, c.nstep, c.gamma)
+        return update(s, batch, k_u, step)
+
+    state, metrics = jax.lax.scan(body, state, jax.random.split(rng, num_updates))
+    return state, jax.tree.map(jnp.mean, metrics)

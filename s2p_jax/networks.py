@@ -1,0 +1,118 @@
+"""Encoder, actor and critic of DrQ-v2 / S2P-DrQ-v2 in flax.linen.
+
+Widths are config fields (paper defaults) so tests can shrink them. Every
+module here handles ONE observation stream; the agents stack parameters of
+several streams / Q heads along leading axes and evaluate them with vmap.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import flax.linen as nn
+import jax.numpy as jnp
+
+# DrQ-v2 `utils.weight_init`: orthogonal weights, zero bias; conv with relu gain.
+_linear_init = nn.initializers.orthogonal(scale=1.0)
+_conv_init = nn.initializers.orthogonal(scale=math.sqrt(2.0))
+_zeros = nn.initializers.zeros
+
+
+def _dense(features: int, name: str | None = None) -> nn.Dense:
+    return nn.Dense(features, kernel_init=_linear_init, bias_init=_zeros, name=name)
+
+
+class Encoder(nn.Module):
+    """Conv stack on a uint8 frame stack (..., S, H, W, 3) -> flat features.
+
+    Frames are stacked to channels (S*3), scaled x/255 - 0.5 (DrQ-v2). Conv
+    3x3, stride 2, pad 1, ReLU after every layer. `conv_dtype` sets the conv
+    compute dtype (bf16 option); parameters and the output stay float32.
+    """
+
+    channels: Sequence[int] = (32, 64, 128, 256)
+    conv_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
+        *batch, s, h, w, c = obs.shape
+        x = obs.reshape((-1, s, h, w, c))
+        x = jnp.moveaxis(x, 1, 3).reshape((-1, h, w, s * c))  # (B, H, W, S*3)
+        dtype = jnp.dtype(self.conv_dtype)
+        x = (x.astype(jnp.float32) / 255.0 - 0.5).astype(dtype)
+        for i, ch in enumerate(self.channels):
+            x = nn.Conv(ch, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)),
+                        kernel_init=_conv_init, bias_init=_zeros, dtype=dtype,
+                        param_dtype=jnp.float32, name=f"conv_{i}")(x)
+            x = nn.relu(x)
+        x = x.astype(jnp.float32)
+        return x.reshape((*batch, -1))
+
+
+class Trunk(nn.Module):
+    """Linear(feature_dim) + LayerNorm + tanh, as DrQ-v2's actor/critic trunk."""
+
+    feature_dim: int = 64
+
+    @nn.compact
+    def __call__(self, h: jnp.ndarray) -> jnp.ndarray:
+        x = _dense(self.feature_dim, "linear")(h)
+        x = nn.LayerNorm(epsilon=1e-5, name="ln")(x)
+        return jnp.tanh(x)
+
+
+class MLP(nn.Module):
+    """Hidden ReLU layers then a linear output."""
+
+    hidden_dims: Sequence[int]
+    out_dim: int
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        for i, d in enumerate(self.hidden_dims):
+            x = nn.relu(_dense(d, f"hidden_{i}")(x))
+        return _dense(self.out_dim, "out")(x)
+
+
+class Actor(nn.Module):
+    """Deterministic DrQ-v2 actor: trunk -> MLP -> tanh mean in [-1, 1]."""
+
+    action_dim: int
+    feature_dim: int = 64
+    hidden_dims: Sequence[int] = (1024, 1024)
+
+    @nn.compact
+    def __call__(self, h: jnp.ndarray) -> jnp.ndarray:
+        f = Trunk(self.feature_dim, name="trunk")(h)
+        return jnp.tanh(MLP(self.hidden_dims, self.action_dim, name="policy")(f))
+
+
+class QHead(nn.Module):
+    """One Q function on (trunk feature, action)."""
+
+    hidden_dims: Sequence[int] = (1024, 1024)
+
+    @nn.compact
+    def __call__(self, f: jnp.ndarray, a: jnp.ndarray) -> jnp.ndarray:
+        x = jnp.concatenate([f, a], axis=-1)
+        return MLP(self.hidden_dims, 1, name="mlp")(x)[..., 0]
+
+
+class Critic(nn.Module):
+    """DrQ-v2 critic of one stream: one trunk shared by `num_q` Q heads.
+
+    The heads are stacked parameters evaluated with nn.vmap; returns
+    (num_q, ...) Q values.
+    """
+
+    feature_dim: int = 64
+    hidden_dims: Sequence[int] = (1024, 1024)
+    num_q: int = 2
+
+    @nn.compact
+    def __call__(self, h: jnp.ndarray, a: jnp.ndarray) -> jnp.ndarray:
+        f = Trunk(self.feature_dim, name="trunk")(h)
+        heads = nn.vmap(QHead, variable_axes={"params": 0},
+                        split_rngs={"params": True}, in_axes=None, out_axes=0,
+                        axis_size=self.num_q)
+        return heads(self.hidden_dims, name="heads")(f, a)
