@@ -78,7 +78,8 @@ def load_task(task: str):
     if task == "test":
         return test_scene_model(), "wrist_cam"
     from mjx_envs import scene  # the lead's scene builder
-    return scene.build_model(task), "wrist_cam"
+    out = scene.build_model(task)
+    return (out[0] if isinstance(out, tuple) else out), "wrist_cam"
 
 
 def random_states(model: mujoco.MjModel, num: int, seed: int = 0,
@@ -133,21 +134,10 @@ def our_frames(model, datas, camera, height, width, shadows=True):
     """Our renderer, vmapped over the states."""
     tables = R.build_render_tables(model, camera, height, width, shadows=shadows)
     params = R.default_render_params(tables)
-    fields = {k: np.stack([getattr(d, k) for d in datas])
-              for k in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat")}
-    fields["geom_xmat"] = fields["geom_xmat"].reshape(len(datas), -1, 3, 3)
-    fields["cam_xmat"] = fields["cam_xmat"].reshape(len(datas), -1, 3, 3)
-    fn = jax.jit(jax.vmap(lambda f: R.render_with_segmentation(
-        tables, params, _Fields(**f))))
-    img, seg = fn(fields)
+    inputs = jax.tree.map(lambda *x: np.stack(x), *[R.render_inputs(d) for d in datas])
+    fn = jax.jit(jax.vmap(lambda x: R.render_with_segmentation(tables, params, x)))
+    img, seg = fn(inputs)
     return np.asarray(img), np.asarray(seg)
-
-
-class _Fields:
-    """Minimal stand-in for mjx.Data: just the fields the renderer reads."""
-
-    def __init__(self, **kw):
-        self.__dict__.update(kw)
 
 
 def agreement(seg_a, seg_b) -> float:

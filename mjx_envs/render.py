@@ -91,6 +91,25 @@ class RenderParams:
     fovy: jax.Array           # () vertical field of view, degrees
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RenderInputs:
+    """The four mjx.Data fields the renderer reads (for MjData / tests)."""
+
+    geom_xpos: jax.Array  # (ngeom, 3)
+    geom_xmat: jax.Array  # (ngeom, 3, 3)
+    cam_xpos: jax.Array   # (ncam, 3)
+    cam_xmat: jax.Array   # (ncam, 3, 3)
+
+
+def render_inputs(data: Any) -> RenderInputs:
+    """RenderInputs of an mujoco.MjData or mjx.Data (copies C arrays)."""
+    f = lambda x, s: np.array(x, np.float32).reshape(s) if isinstance(
+        x, np.ndarray) else jnp.reshape(x, s)
+    return RenderInputs(f(data.geom_xpos, (-1, 3)), f(data.geom_xmat, (-1, 3, 3)),
+                        f(data.cam_xpos, (-1, 3)), f(data.cam_xmat, (-1, 3, 3)))
+
+
 def default_render_params(tables: RenderTables) -> RenderParams:
     """Params that reproduce the model's colours and camera."""
     f32 = lambda x: jnp.asarray(x, jnp.float32)
