@@ -1,0 +1,211 @@
+"""Agent losses vs a plain-numpy forward pass, and seed-vmap equivalence."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from s2p_jax import replay as R
+from s2p_jax.agents import common, drqv2, s2p_drqv2
+from s2p_jax.agents.common import DrQV2Config
+
+CFG = DrQV2Config(batch_size=5, channels=(4, 8), feature_dim=8, hidden_dims=(16, 12),
+                  stddev_clips=(0.3, 0.2))
+OBS = (3, 16, 16, 3)
+
+
+# ------------------------------------------------------------ numpy forward
+
+def np_conv(x, k, b):
+    xp = np.pad(x, [(0, 0), (1, 1), (1, 1), (0, 0)])
+    ho, wo = x.shape[1] // 2, x.shape[2] // 2
+    out = np.zeros((x.shape[0], ho, wo, k.shape[-1]))
+    for di in range(3):
+        for dj in range(3):
+            out += xp[:, di:di + 2 * ho:2, dj:dj + 2 * wo:2, :] @ k[di, dj]
+    return out + b
+
+
+def np_encoder(p, obs):
+    b, s, h, w, c = obs.shape
+    x = np.moveaxis(obs, 1, 3).reshape(b, h, w, s * c).astype(np.float64) / 255.0 - 0.5
+    i = 0
+    while f"conv_{i}" in p:
+        x = np.maximum(np_conv(x, np.asarray(p[f"conv_{i}"]["kernel"], np.float64),
+                               np.asarray(p[f"conv_{i}"]["bias"])), 0.0)
+        i += 1
+    return x.reshape(b, -1)
+
+
+def np_dense(p, x):
+    return x @ np.asarray(p["kernel"], np.float64) + np.asarray(p["bias"], np.float64)
+
+
+def np_trunk(p, h):
+    x = np_dense(p["linear"], h)
+    m, v = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
+    return np.tanh((x - m) / np.sqrt(v + 1e-5) * np.asarray(p["ln"]["scale"]) + np.asarray(p["ln"]["bias"]))
+
+
+def np_mlp(p, x):
+    i = 0
+    while f"hidden_{i}" in p:
+        x = np.maximum(np_dense(p[f"hidden_{i}"], x), 0.0)
+        i += 1
+    return np_dense(p["out"], x)
+
+
+def np_actor(p, h):
+    return np.tanh(np_mlp(p["policy"], np_trunk(p["trunk"], h)))
+
+
+def np_q(critic, s, k, h, a, a_max):
+    """Q_{s,k}(h, a) from stacked critic params."""
+    p = jax.tree.map(lambda x: np.asarray(x)[s], critic)
+    f = np_trunk(p["trunk"], h)
+    a = np.pad(a, [(0, 0), (0, a_max - a.shape[-1])])
+    head = jax.tree.map(lambda x: x[k], p["heads"]["mlp"])
+    return np_mlp(head, np.concatenate([f, a], -1))[:, 0]
+
+
+def np_noisy(key, mu, std, clip):
+    eps = np.clip(std * np.asarray(jax.random.normal(key, mu.shape), np.float64), -clip, clip)
+    return np.clip(mu + eps, -1 + 1e-6, 1 - 1e-6)
+
+
+# ------------------------------------------------------------ fixtures
+
+def _batch(rng, spec, b):
+    f = spec.num_streams
+    obs = rng.integers(0, 256, size=(b, f, *spec.obs_shape), dtype=np.uint8)
+    nxt = rng.integers(0, 256, size=(b, f, *spec.obs_shape), dtype=np.uint8)
+    return R.Batch(obs=obs, action=rng.uniform(-1, 1, (b, spec.action_dim)).astype(np.float32),
+                   reward=rng.normal(size=b).astype(np.float32),
+                   discount=(0.99 ** 3 * rng.integers(0, 2, b)).astype(np.float32),
+                   next_obs=nxt)
+
+
+@pytest.fixture(params=["s2p", "drqv2"])
+def setup(request):
+    spec = (s2p_drqv2.make_spec(OBS, config=CFG) if request.param == "s2p"
+            else drqv2.make_spec(OBS, 4, config=CFG))
+    state = common.init(jax.random.key(0), spec)
+    other = common.init(jax.random.key(1), spec)   # a target critic unlike the online one
+    state = state.replace(target_critic=other.params["critic"])
+    return spec, state, _batch(np.random.default_rng(0), spec, 5)
+
+
+def test_encoder_matches_numpy(setup):
+    spec, state, batch = setup
+    h = np.asarray(common.encode(spec, state.params["encoder"], batch.obs))
+    want = np.stack([np_encoder(state.params["encoder"], batch.obs[:, s])
+                     for s in range(spec.num_streams)], 1)
+    np.testing.assert_allclose(h, want, rtol=1e-4, atol=1e-5)
+
+
+def test_td_target_critic_and_actor_loss_match_numpy(setup):
+    spec, state, batch = setup
+    f, a_max, std = spec.num_streams, max(spec.action_dims), 0.5
+    p = state.params
+    h = np.asarray(common.encode(spec, p["encoder"], batch.obs), np.float64)
+    h_next = np.asarray(common.encode(spec, p["encoder"], batch.next_obs), np.float64)
+    key = jax.random.key(7)
+
+    # TD target
+    y = np.asarray(common.td_target(spec, p, state.target_critic, jnp.asarray(h_next, jnp.float32),
+                                    batch.reward, batch.discount, key, std))
+    keys = jax.random.split(key, f)
+    v = 0.0
+    for s in range(f):
+        mu = np_actor(jax.tree.map(np.asarray, p["actor"][s]), h_next[:, s])
+        a = np_noisy(keys[s], mu, std, CFG.stddev_clips[s])
+        v = v + np.minimum(*[np_q(state.target_critic, s, k, h_next[:, s], a, a_max) for k in range(2)])
+    y_ref = batch.reward + batch.discount * v
+    np.testing.assert_allclose(y, y_ref, rtol=1e-4, atol=1e-4)
+
+    # critic loss: sum_k mean (sum_s Q_{s,k} - y)^2
+    actions = common.split_action(spec, jnp.asarray(batch.action))
+    loss, _ = common.critic_loss(spec, p["critic"], jnp.asarray(h, jnp.float32), actions, jnp.asarray(y_ref, jnp.float32))
+    ref = sum(np.mean((sum(np_q(p["critic"], s, k, h[:, s], np.asarray(actions[s]), a_max)
+                           for s in range(f)) - y_ref) ** 2) for k in range(2))
+    np.testing.assert_allclose(loss, ref, rtol=1e-4, atol=1e-5)
+
+    # actor loss: -mean sum_s min_k Q_{s,k}(h_s, a~_s)
+    key2 = jax.random.key(8)
+    l_pi = common.actor_loss(spec, p["actor"], p["critic"], jnp.asarray(h, jnp.float32), key2, std)
+    keys = jax.random.split(key2, f)
+    tot = 0.0
+    for s in range(f):
+        mu = np_actor(jax.tree.map(np.asarray, p["actor"][s]), h[:, s])
+        a = np_noisy(keys[s], mu, std, CFG.stddev_clips[s])
+        tot = tot + np.minimum(*[np_q(p["critic"], s, k, h[:, s], a, a_max) for k in range(2)])
+    np.testing.assert_allclose(l_pi, -tot.mean(), rtol=1e-4, atol=1e-5)
+
+
+def test_s2p_has_four_stacked_q_heads():
+    spec = s2p_drqv2.make_spec(OBS, config=CFG)
+    state = common.init(jax.random.key(0), spec)
+    k = state.params["critic"]["heads"]["mlp"]["hidden_0"]["kernel"]
+    assert k.shape == (2, 2, CFG.feature_dim + 4, CFG.hidden_dims[0])
+    assert [a["policy"]["out"]["kernel"].shape[-1] for a in state.params["actor"]] == [4, 1]
+
+
+def test_act_shapes_and_schedule():
+    spec = s2p_drqv2.make_spec(OBS, config=CFG)
+    state = common.init(jax.random.key(0), spec)
+    obs = jnp.zeros((7, *OBS), jnp.uint8)
+    act = jax.jit(common.act, static_argnums=2)
+    for stream, dim in [(0, 4), (1, 1)]:
+        a = act(state, obs, stream, jax.random.key(1), 10**6, False)
+        b = act(state, obs, stream, jax.random.key(1), 10**6, True)
+        assert a.shape == b.shape == (7, dim)
+        assert not np.allclose(a, b) and np.all(np.abs(b) <= 1)
+    assert float(common.linear_schedule((1.0, 0.1, 30000.0), 15000)) == pytest.approx(0.55)
+    assert float(common.linear_schedule((1.0, 0.1, 30000.0), 10**6)) == pytest.approx(0.1)
+
+
+def _filled_replay(spec, num_envs=2, cap=16, n=14):
+    rng = np.random.default_rng(1)
+    rb = R.init(spec.replay_config(num_envs, cap))
+    for t in range(n):
+        rb = R.add(rb, rng.integers(0, 256, (num_envs, spec.num_streams, *spec.obs_shape[1:]), dtype=np.uint8),
+                   rng.uniform(-1, 1, (num_envs, spec.action_dim)), rng.normal(size=num_envs),
+                   np.ones(num_envs), np.array([t % 6 == 0] * num_envs), np.array([t % 6 == 5] * num_envs))
+    return rb
+
+
+@pytest.mark.parametrize("make", [lambda: s2p_drqv2.make_spec(OBS, config=CFG),
+                                  lambda: drqv2.make_spec(OBS, 4, config=CFG)])
+def test_vmapped_two_seed_update_equals_single(make):
+    spec = make()
+    keys = jax.random.split(jax.random.key(0), 2)
+    states = jax.vmap(lambda k: common.init(k, spec))(keys)
+    rb = _filled_replay(spec)
+    rngs = jax.random.split(jax.random.key(5), 2)
+    um = jax.jit(common.update_many, static_argnums=4)
+    vm = jax.jit(jax.vmap(common.update_many, in_axes=(0, None, 0, None, None)), static_argnums=4)
+    out_v, met_v = vm(states, rb, rngs, 100, 2)
+    for i in range(2):
+        single = common.init(keys[i], spec)
+        out_s, met_s = um(single, rb, rngs[i], 100, 2)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a[i], b, rtol=2e-5, atol=2e-6),
+                     out_v.params, out_s.params)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a[i], b, rtol=2e-5, atol=2e-6),
+                     met_v, met_s)
+    # the update moved the params, the target moved by tau
+    p0 = common.init(keys[0], spec)
+    assert not np.allclose(out_v.params["encoder"]["conv_0"]["kernel"][0],
+                           p0.params["encoder"]["conv_0"]["kernel"])
+
+
+def test_bf16_conv_runs():
+    cfg = dataclasses.replace(CFG, conv_dtype="bfloat16")
+    spec = s2p_drqv2.make_spec(OBS, config=cfg)
+    state = common.init(jax.random.key(0), spec)
+    rb = _filled_replay(spec)
+    out, m = jax.jit(common.update_many, static_argnums=4)(state, rb, jax.random.key(1), 0, 2)
+    assert np.isfinite(float(m["critic_loss"]))
+    assert out.params["encoder"]["conv_0"]["kernel"].dtype == jnp.float32
