@@ -1,0 +1,250 @@
+"""PegInHole: one env as pure functions `reset(rng) -> State`, `step(state, a) -> State`.
+
+Follows the MuJoCo Playground / Brax convention; the caller vmaps. The action
+is the 4-DOF command (a_x, a_y, a_z, a_r) in [-1, 1]: each component scales to
+a target offset of the peg tip from its current pose for this env step, held
+by the OSC over `substeps` physics steps. Primitive schemes (S2P, action
+repeat, planned sequences) are wrappers in `mjx_envs.wrappers`.
+
+`step` never resets: a finished episode stays finished until the caller resets
+it (see `wrappers.AutoReset`), so the terminal observation is kept.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from mjx_envs import osc, scene, shapes
+
+# Nominal arm pose: peg tip 40 mm above the hole centre, peg upright, yaw 0
+# (solved once with C MuJoCo on the planar sub-chain q2, q4, q6, q7).
+NOMINAL_QPOS = (0.0, 0.73959, 0.0, -1.48741, 0.0, 0.91459, -1.5708)
+
+# Force-penalty weights of the paper (positive magnitudes, SPEC.md section 4).
+FORCE_PENALTY_WEIGHTS = {"x_shape": 0.8, "v_shape": 0.5}
+INSERTION_WEIGHTS = {"rj45": 70.0}
+STAGES = ("reaching", "alignment", "insertion", "completion")
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardConfig:
+    w_reach: float = 1.0
+    w_align: float = 1.0
+    w_insert: float | None = None   # None: 40, or 70 for rj45 (paper)
+    tanh_scale: float = 10.0        # lambda, 1/m
+    align_dist: float = 0.005       # eps_a
+    align_angle: float = 0.05       # delta_a, rad
+    complete_dist: float = 0.001    # eps_f
+    force_penalty: bool = False
+    force_threshold: float = 15.0   # N
+    force_weight: float | None = None  # None: paper's per-task weight (0.8 X, 0.5 V), else 0.5
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    task: str = "trapezoid"
+    clearance: float = shapes.DEFAULT_CLEARANCE
+    timestep: float = 0.005
+    substeps: int = 8               # physics steps per env step (40 ms, 25 Hz control)
+    solver_iterations: int = 10
+    ls_iterations: int = 10
+    max_episode_steps: int = 200
+    pos_action_scale: float = 0.005  # m of target offset per unit action
+    yaw_action_scale: float = 0.05   # rad of target offset per unit action
+    reset_pos_range: tuple[float, float, float] = (0.02, 0.02, 0.03)
+    reset_yaw_range: float = 0.3
+    nominal_tip_height: float = scene.NOMINAL_TIP_HEIGHT
+    # Target clamp, relative to the hole's surface centre, so the peg stays over the fixture.
+    workspace_low: tuple[float, float, float] = (-0.05, -0.05, -0.03)
+    workspace_high: tuple[float, float, float] = (0.05, 0.05, 0.10)
+    yaw_limit: float = 0.6
+    max_joint_speed: float = 10.0    # rad/s; above this the state counts as blown up
+    osc: osc.OSCConfig = osc.OSCConfig()
+    reward: RewardConfig = RewardConfig()
+
+    def scene_config(self) -> scene.SceneConfig:
+        return scene.SceneConfig(task=self.task, clearance=self.clearance, timestep=self.timestep,
+                                 solver_iterations=self.solver_iterations,
+                                 ls_iterations=self.ls_iterations)
+
+    def validate(self) -> None:
+        if self.task not in shapes.TASKS:
+            raise ValueError(f"unknown task {self.task!r}; allowed: {', '.join(shapes.TASKS)}")
+        shapes.task_geometry(self.task, self.clearance)  # raises on a bad clearance
+        for name in ("substeps", "max_episode_steps"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be a positive integer")
+        if self.timestep <= 0:
+            raise ValueError(f"timestep={self.timestep!r} must be > 0")
+
+
+@struct.dataclass
+class State:
+    data: mjx.Data
+    obs: Any
+    reward: jax.Array
+    done: jax.Array
+    metrics: dict
+    info: dict
+
+
+class PegInHole:
+    """The single-env peg-in-hole task on MJX (a frozen config plus compiled model)."""
+
+    def __init__(self, config: EnvConfig = EnvConfig(), render_fn: Callable | None = None):
+        config.validate()
+        self.config = config
+        self.mj_model, self.scene = scene.build_model(config.scene_config())
+        if self.mj_model.nv != 7:
+            raise AssertionError("the OSC assumes the 7 arm joints are the only dofs")
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self.render_fn = render_fn
+        task = self.scene.task
+        rc = config.reward
+        self.w_insert = rc.w_insert if rc.w_insert is not None else INSERTION_WEIGHTS.get(config.task, 40.0)
+        self.w_force = rc.force_weight if rc.force_weight is not None else FORCE_PENALTY_WEIGHTS.get(config.task, 0.5)
+        self.hole_top = np.array([*self.scene.hole_xy, self.scene.hole_surface_z])
+        self.hole_bottom = self.hole_top - np.array([0.0, 0.0, task.hole_depth])
+        self._torque_limit = np.asarray(scene.TORQUE_LIMITS)
+
+    # ----- observations -----
+    def state_obs(self, data: mjx.Data) -> jax.Array:
+        """Privileged observation: peg tip relative to the hole, yaw, velocities (debug, scripted policy)."""
+        tip = data.site_xpos[self.scene.tip_site]
+        rot = data.xmat[self.scene.peg_body]
+        yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
+        jac = osc.task_jacobian(self.mjx_model, data, self.scene.tip_site, self.scene.peg_body)
+        vel = jac @ data.qvel
+        return jnp.concatenate([tip - self.hole_top, yaw[None], vel[:3], vel[5:6]])
+
+    def observe(self, data: mjx.Data, info: dict) -> jax.Array:
+        if self.render_fn is None:
+            return self.state_obs(data)
+        return self.render_fn(data, info)
+
+    # ----- reset -----
+    def reset(self, rng: jax.Array) -> State:
+        cfg = self.config
+        rng, key_pos, key_yaw = jax.random.split(rng, 3)
+        offset = jax.random.uniform(key_pos, (3,), minval=-1.0, maxval=1.0) * jnp.asarray(cfg.reset_pos_range)
+        yaw = jax.random.uniform(key_yaw, (), minval=-cfg.reset_yaw_range, maxval=cfg.reset_yaw_range)
+        tip_des = jnp.asarray(self.hole_top) + jnp.array([0.0, 0.0, cfg.nominal_tip_height]) + offset
+        data = mjx.make_data(self.mjx_model).replace(qpos=jnp.asarray(NOMINAL_QPOS))
+        qpos = osc.solve_ik(self.mjx_model, data, self.scene.tip_site, self.scene.peg_body,
+                            tip_des, osc.yaw_rotation(yaw))
+        data = mjx.forward(self.mjx_model, data.replace(qpos=qpos))
+        info = {"rng": rng, "steps": jnp.zeros((), jnp.int32), "target_pos": tip_des,
+                "target_yaw": yaw}
+        metrics = self._metrics(data, jnp.zeros(3), blowup=jnp.zeros((), bool))
+        reward, _ = self.reward(data, jnp.zeros(3))
+        return State(data=data, obs=self.observe(data, info), reward=reward,
+                     done=jnp.zeros((), bool), metrics=metrics, info=info)
+
+    # ----- step -----
+    def step(self, state: State, action: jax.Array) -> State:
+        cfg = self.config
+        action = jnp.clip(action, -1.0, 1.0)
+        data = state.data
+        tip = data.site_xpos[self.scene.tip_site]
+        rot = data.xmat[self.scene.peg_body]
+        yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
+        hole = jnp.asarray(self.hole_top)
+        target_pos = jnp.clip(tip + cfg.pos_action_scale * action[:3],
+                              hole + jnp.asarray(cfg.workspace_low), hole + jnp.asarray(cfg.workspace_high))
+        target_yaw = jnp.clip(yaw + cfg.yaw_action_scale * action[3], -cfg.yaw_limit, cfg.yaw_limit)
+        target_rot = osc.yaw_rotation(target_yaw)
+
+        def control(d):
+            tau = osc.osc_torque(cfg.osc, self.mjx_model, d, self.scene.tip_site, self.scene.peg_body,
+                                 target_pos, target_rot)
+            return jnp.clip(tau, -self._torque_limit, self._torque_limit)
+
+        def substep(d, _):
+            return osc.controlled_step(self.mjx_model, d, control), None
+
+        new_data, _ = jax.lax.scan(substep, data, None, length=cfg.substeps)
+        new_data = mjx.kinematics(self.mjx_model, new_data)  # poses of the new qpos for reward / render
+        blowup = ~(jnp.all(jnp.isfinite(new_data.qpos)) & jnp.all(jnp.isfinite(new_data.qvel))
+                   & (jnp.max(jnp.abs(new_data.qvel)) < cfg.max_joint_speed))
+        # A blown-up state never reaches reward or observation: keep the last good one, end the episode.
+        new_data = jax.tree_util.tree_map(lambda new, old: jnp.where(blowup, old, new), new_data, data)
+        force = jnp.where(blowup, 0.0, self.contact_force(new_data))
+        reward, success = self.reward(new_data, force)
+        reward = jnp.where(blowup, 0.0, reward)
+        success = success & ~blowup
+        steps = state.info["steps"] + 1
+        done = success | blowup | (steps >= cfg.max_episode_steps)
+        info = {**state.info, "steps": steps, "target_pos": target_pos, "target_yaw": target_yaw}
+        metrics = self._metrics(new_data, force, blowup)
+        return State(data=new_data, obs=self.observe(new_data, info), reward=reward, done=done,
+                     metrics=metrics, info=info)
+
+    # ----- task quantities -----
+    def contact_force(self, data: mjx.Data) -> jax.Array:
+        """Net contact force on the peg and fingers (world frame, N).
+
+        Every contact in the scene involves the peg or the finger guard, so this
+        is what a tared wrist force sensor reads quasi-statically (the paper
+        measures the end-effector load first and uses the external force).
+        """
+        if data._impl.contact.dist.shape[0] == 0:
+            return jnp.zeros(3)
+        force, idx = mjx._src.support.contact_force_dim(self.mjx_model, data, 3)
+        frames = data._impl.contact.frame[idx].reshape(-1, 3, 3)
+        world = jnp.einsum("ci,cij->cj", force[:, :3], frames)  # force of geom1 on geom2
+        return -jnp.sum(world, axis=0)                            # geom1 is always peg/guard
+
+    def pose_errors(self, data: mjx.Data):
+        tip = data.site_xpos[self.scene.tip_site]
+        rot = data.xmat[self.scene.peg_body]
+        ds1 = jnp.linalg.norm(tip - jnp.asarray(self.hole_top))
+        ds2 = jnp.linalg.norm(tip - jnp.asarray(self.hole_bottom))
+        angle = osc.rotation_angle(rot, jnp.eye(3))
+        depth = self.hole_top[2] - tip[2]
+        lateral = jnp.linalg.norm(tip[:2] - jnp.asarray(self.hole_top[:2]))
+        return ds1, ds2, angle, depth, lateral
+
+    def reward(self, data: mjx.Data, force: jax.Array):
+        """Staged reward of SPEC.md section 4 (max over active stages); returns (reward, success)."""
+        rc = self.config.reward
+        errors = self.pose_errors(data)
+        stage_rewards, active = self._stages(*errors)
+        reward = jnp.max(jnp.where(active, stage_rewards, -jnp.inf))
+        if rc.force_penalty:
+            fnorm = jnp.linalg.norm(force)
+            excess = jnp.maximum(fnorm - rc.force_threshold, 0.0)
+            reward = reward - self.w_force * excess  # = w_f * 1[|f|>f_max] * ||f - f_max|| along f
+        return reward, active[3]
+
+    def _stages(self, ds1, ds2, angle, depth, lateral):
+        rc = self.config.reward
+        aligned = (ds1 <= rc.align_dist) & (angle <= rc.align_angle)
+        # Reading: once the tip is in the hole ds1 grows with depth, so "alignment
+        # achieved" for the insertion stage means upright and laterally within eps_a.
+        inserted = (depth > 0.0) & (angle <= rc.align_angle) & (lateral <= rc.align_dist)
+        stage_rewards = jnp.stack([
+            rc.w_reach * (1.0 - jnp.tanh(rc.tanh_scale * ds1)),
+            3.0 + rc.w_align * (1.0 - ds1 / rc.align_dist),
+            4.0 + self.w_insert * depth,
+            jnp.asarray(10.0),
+        ])
+        active = jnp.stack([jnp.asarray(True), aligned, inserted, ds2 <= rc.complete_dist])
+        return stage_rewards, active
+
+    def stage(self, data: mjx.Data) -> jax.Array:
+        """Index of the highest active reward stage (0 reaching ... 3 completion)."""
+        _, active = self._stages(*self.pose_errors(data))
+        return jnp.max(jnp.where(active, jnp.arange(4), 0))
+
+    def _metrics(self, data, force, blowup):
+        ds1, ds2, angle, depth, _ = self.pose_errors(data)
+        return {"success": ds2 <= self.config.reward.complete_dist, "stage": self.stage(data),
+                "contact_force": jnp.linalg.norm(force), "depth": depth, "ds1": ds1,
+                "orientation_error": angle, "blowup": blowup}

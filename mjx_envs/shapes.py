@@ -1,0 +1,250 @@
+"""Peg cross-sections of the ten tasks, and the convex pieces MJX can collide.
+
+MJX collides convex shapes only, so every peg is a union of convex polygons
+(extruded to prisms) and every hole is the fixture block minus the peg outline
+grown by the clearance, cut into convex pieces. Everything is generated from
+2-D outlines here; nothing is hand-typed per task.
+
+Units: metres. The peg's insertion axis is z; outlines live in the x-y plane
+of the peg frame, centred on the peg's axis.
+
+Sources: the seven convex sections follow the MIT `tactile_envs` assets as
+listed in SPEC.md section 1. X-shape, V-shape and RJ45 are new in the paper and
+their dimensions are not given there: our readings are in `NEW_SHAPES_NOTE`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import shapely
+from shapely import affinity
+from shapely.geometry import Polygon, box as shapely_box
+from shapely.ops import unary_union
+
+TASKS = ("square", "rectangle", "horizontal", "vertical", "triangle",
+         "trapezoid", "rhombus", "x_shape", "v_shape", "rj45")
+
+NEW_SHAPES_NOTE = (
+    "x_shape: two 50x14 mm bars crossing at right angles, rotated 45 deg; "
+    "v_shape: two 40x12 mm bars meeting at the bottom at a 60 deg opening; "
+    "rj45: 8P8C plug scaled 2x (body 24x16 mm, latch tab 8x4 mm centred on a "
+    "long side). Chosen by us: the paper gives no dimensions.")
+
+MM = 1e-3
+PEG_HEIGHT = 30 * MM
+DEFAULT_CLEARANCE = 1.25 * MM
+MAX_MESH_VERTICES = 16
+
+
+def _rect(w: float, h: float, cx: float = 0.0, cy: float = 0.0, angle_deg: float = 0.0) -> Polygon:
+    poly = shapely_box(cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2)
+    return affinity.rotate(poly, angle_deg, origin=(0.0, 0.0)) if angle_deg else poly
+
+
+def _regular_triangle(side: float) -> Polygon:
+    r = side / math.sqrt(3.0)  # circumradius; centroid at the origin
+    pts = [(r * math.cos(a), r * math.sin(a)) for a in np.deg2rad([90.0, 210.0, 330.0])]
+    return Polygon(pts)
+
+
+def _trapezoid(bottom: float, top: float, height: float) -> Polygon:
+    # Centred on the centroid of the area so the peg axis sits at its middle.
+    poly = Polygon([(-bottom / 2, -height / 2), (bottom / 2, -height / 2),
+                    (top / 2, height / 2), (-top / 2, height / 2)])
+    c = poly.centroid
+    return affinity.translate(poly, -c.x, -c.y)
+
+
+def _rhombus(d_x: float, d_y: float) -> Polygon:
+    return Polygon([(d_x / 2, 0.0), (0.0, d_y / 2), (-d_x / 2, 0.0), (0.0, -d_y / 2)])
+
+
+def _v_shape(length: float, width: float, opening_deg: float) -> list[Polygon]:
+    """A chevron cut along its axis into two convex quadrilaterals."""
+    k = 1.0 / math.tan(math.radians(opening_deg / 2))  # slope of the arms
+    rise = length * math.cos(math.radians(opening_deg / 2))
+    thick = width * math.sqrt(1 + k * k)  # vertical thickness giving arm width `width`
+    halves = [Polygon([(0.0, 0.0), (s * rise / k, rise), (s * (rise - thick) / k, rise), (0.0, thick)])
+              for s in (-1.0, 1.0)]
+    c = unary_union(halves).centroid
+    return [affinity.translate(h, -c.x, -c.y) for h in halves]
+
+
+def peg_pieces_2d(task: str) -> list[Polygon]:
+    """Convex polygons whose union is the peg's cross-section."""
+    if task == "square":
+        return [_rect(30 * MM, 30 * MM)]
+    if task == "rectangle":
+        return [_rect(20 * MM, 10 * MM)]
+    if task == "horizontal":
+        return [_rect(60 * MM, 20 * MM)]
+    if task == "vertical":
+        return [_rect(20 * MM, 50 * MM)]
+    if task == "triangle":
+        return [_regular_triangle(30 * MM)]
+    if task == "trapezoid":
+        return [_trapezoid(40 * MM, 25 * MM, 12.99 * MM)]
+    if task == "rhombus":
+        return [_rhombus(30 * MM, 50 * MM)]
+    if task == "x_shape":
+        bar = 50 * MM, 14 * MM
+        # Three convex pieces, disjoint: one long bar and two stubs, so that the
+        # pieces do not overlap (overlapping pieces double-count contacts).
+        long_bar = _rect(bar[1], bar[0], angle_deg=45.0)
+        stub_len = (bar[0] - bar[1]) / 2
+        offset = bar[1] / 2 + stub_len / 2
+        stubs = [_rect(stub_len, bar[1], s * offset, 0.0, angle_deg=45.0) for s in (-1, 1)]
+        return [long_bar] + stubs
+    if task == "v_shape":
+        return _v_shape(40 * MM, 12 * MM, 60.0)
+    if task == "rj45":
+        body = _rect(24 * MM, 16 * MM, 0.0, -2 * MM)
+        tab = _rect(8 * MM, 4 * MM, 0.0, 8 * MM)  # sits on the body's top side
+        return [body, tab]
+    raise ValueError(f"unknown task {task!r}; allowed: {', '.join(TASKS)}")
+
+
+def _as_polygons(geom) -> list[Polygon]:
+    if geom.is_empty:
+        return []
+    if isinstance(geom, Polygon):
+        return [geom]
+    return [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon) and g.area > 0]
+
+
+def convex_decompose(poly: Polygon, tol: float = 1e-9) -> list[Polygon]:
+    """Cut a polygon (holes allowed) into convex pieces by vertical slabs.
+
+    Between two consecutive vertex x-coordinates no edge ends, so every
+    connected part of a slab is a trapezoid: convex by construction. Adjacent
+    slab pieces are then merged greedily while their union stays convex, which
+    turns e.g. the square-hole fixture into four boxes.
+    """
+    xs = sorted({round(x, 12) for ring in [poly.exterior, *poly.interiors] for x, _ in ring.coords})
+    ymin, ymax = poly.bounds[1] - 1.0, poly.bounds[3] + 1.0
+    pieces: list[Polygon] = []
+    for x0, x1 in zip(xs[:-1], xs[1:]):
+        if x1 - x0 < tol:
+            continue
+        slab = shapely_box(x0, ymin, x1, ymax)
+        pieces += [_simplify(p) for p in _as_polygons(poly.intersection(slab)) if p.area > tol * tol]
+    return _merge_convex(pieces)
+
+
+def _simplify(p: Polygon) -> Polygon:
+    return shapely.set_precision(p.simplify(1e-9), 1e-9).normalize()
+
+
+def _is_convex(p: Polygon, tol: float = 1e-12) -> bool:
+    return abs(p.convex_hull.area - p.area) <= tol + 1e-9 * p.area
+
+
+def _merge_convex(pieces: list[Polygon]) -> list[Polygon]:
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(pieces)):
+            for j in range(i + 1, len(pieces)):
+                a, b = pieces[i], pieces[j]
+                if a.intersection(b).length <= 0:  # must share an edge
+                    continue
+                u = unary_union([a, b])
+                if isinstance(u, Polygon) and _is_convex(u) and len(u.exterior.coords) - 1 <= MAX_MESH_VERTICES // 2:
+                    pieces[i] = _simplify(u)
+                    del pieces[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return pieces
+
+
+@dataclasses.dataclass(frozen=True)
+class Prism:
+    """A convex vertical prism: a convex 2-D polygon extruded over [z0, z1].
+
+    `as_box` is set when the polygon is a rectangle, so the scene can use an
+    MJX box (cheaper and exact) instead of a mesh.
+    """
+    polygon: tuple[tuple[float, float], ...]  # counter-clockwise, no repeat
+    z0: float
+    z1: float
+
+    def vertices(self) -> np.ndarray:
+        xy = np.asarray(self.polygon)
+        bottom = np.c_[xy, np.full(len(xy), self.z0)]
+        top = np.c_[xy, np.full(len(xy), self.z1)]
+        return np.concatenate([bottom, top])
+
+    def as_box(self):
+        """(centre, half_size, yaw) if the polygon is a rectangle, else None."""
+        xy = np.asarray(self.polygon)
+        if len(xy) != 4:
+            return None
+        edges = np.roll(xy, -1, axis=0) - xy
+        lengths = np.linalg.norm(edges, axis=1)
+        cosines = np.sum(edges * np.roll(edges, -1, axis=0), axis=1) / (lengths * np.roll(lengths, -1))
+        if np.any(np.abs(cosines) > 1e-7):
+            return None
+        e0, e1 = edges[0], edges[1]
+        centre = np.r_[xy.mean(0), (self.z0 + self.z1) / 2]
+        half = np.array([np.linalg.norm(e0) / 2, np.linalg.norm(e1) / 2, (self.z1 - self.z0) / 2])
+        yaw = math.atan2(e0[1], e0[0])
+        return centre, half, yaw
+
+
+def _prism(poly: Polygon, z0: float, z1: float) -> Prism:
+    poly = shapely.geometry.polygon.orient(_simplify(poly), 1.0)
+    coords = tuple((float(x), float(y)) for x, y in poly.exterior.coords[:-1])
+    if 2 * len(coords) > MAX_MESH_VERTICES:
+        raise ValueError(f"piece with {len(coords)} corners exceeds {MAX_MESH_VERTICES} prism vertices")
+    return Prism(coords, z0, z1)
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskGeometry:
+    """Everything the scene needs to know about one peg/hole pair."""
+    task: str
+    peg: tuple[Prism, ...]          # in the peg frame: tip at z = 0, top at PEG_HEIGHT
+    hole_walls: tuple[Prism, ...]   # in the fixture frame: top surface at z = 0
+    fixture_floor: Prism            # the block below the hole
+    peg_outline: Polygon
+    hole_outline: Polygon
+    clearance: float
+    hole_depth: float
+    fixture_half_width: float
+
+    @property
+    def peg_half_extent_xy(self) -> np.ndarray:
+        x0, y0, x1, y1 = self.peg_outline.bounds
+        return np.array([max(-x0, x1), max(-y0, y1)])
+
+
+def task_geometry(task: str, clearance: float = DEFAULT_CLEARANCE, hole_depth: float = 25 * MM,
+                  fixture_half_width: float = 80 * MM, fixture_height: float = 50 * MM) -> TaskGeometry:
+    """Peg prisms and hole-wall prisms for a task, from its 2-D outline."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; allowed: {', '.join(TASKS)}")
+    if not (0.1 * MM <= clearance <= 5 * MM):
+        raise ValueError(f"clearance {clearance!r} m out of range; allowed: 0.0001 to 0.005 m "
+                         f"(default {DEFAULT_CLEARANCE})")
+    pieces = peg_pieces_2d(task)
+    outline = unary_union(pieces)
+    hole = outline.buffer(clearance, join_style="mitre", mitre_limit=10.0)
+    hole = _simplify(hole)
+    block = shapely_box(-fixture_half_width, -fixture_half_width, fixture_half_width, fixture_half_width)
+    walls = convex_decompose(block.difference(hole))
+    floor_top = -hole_depth
+    return TaskGeometry(
+        task=task,
+        peg=tuple(_prism(p, 0.0, PEG_HEIGHT) for p in pieces),
+        hole_walls=tuple(_prism(w, floor_top, 0.0) for w in walls),
+        fixture_floor=_prism(block, -fixture_height, floor_top),
+        peg_outline=outline,
+        hole_outline=hole,
+        clearance=clearance,
+        hole_depth=hole_depth,
+        fixture_half_width=fixture_half_width,
+    )
