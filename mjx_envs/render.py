@@ -286,33 +286,44 @@ def _poses(tables: RenderTables, data: Any):
     return poly, quad
 
 
+def _dot3(a, b):
+    """a.b over the last axis as broadcast multiply-adds (fuses; a dot won't)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _slab_update(key, t_exit, denom, num, pid, pb):
+    """Fold one half-space t*denom <= num into (entering key, exit t)."""
+    t = num / jnp.where(denom == 0, 1.0, denom)
+    low = (1 << pb) - 1
+    k = (jax.lax.bitcast_convert_type(jnp.maximum(t, 0.0), jnp.int32) & ~low) | pid
+    key = jnp.where(denom < 0, jnp.maximum(key, k), key)
+    out = jnp.where(denom > 0, t, jnp.where((denom == 0) & (num < 0), -1.0, jnp.inf))
+    return key, jnp.minimum(t_exit, out)
+
+
 def _poly_hits(n_w, c_w, o, d, pb):
     """Entering key (max over planes, plane id packed) and exit t per prim.
 
     o: (M, 3) or (3,) origins, d: (M, 3) or (3,) directions; result (M, Ga).
+    The plane loop is unrolled so everything is elementwise over (M, Ga):
+    XLA then fuses the whole slab test into the min over prims (a reduce
+    over a small plane axis would materialise (M, Ga, P) arrays on CPU).
     """
-    denom = jnp.einsum("...i,gpi->...gp", d, n_w)
-    num = c_w - jnp.einsum("...i,gpi->...gp", o, n_w)
-    if num.ndim < denom.ndim:
-        num = num[None]
-    safe = jnp.where(denom == 0, 1.0, denom)
-    t = num / safe
-    t_enter = jnp.where(denom < 0, jnp.maximum(t, 0.0), 0.0)
-    pid = jnp.arange(n_w.shape[1], dtype=jnp.int32)
-    low = (1 << pb) - 1
-    key = (jax.lax.bitcast_convert_type(t_enter, jnp.int32) & ~low) | pid
-    t_exit = jnp.where(denom > 0, t, jnp.where((denom == 0) & (num < 0), -1.0, jnp.inf))
-    return jnp.max(key, axis=-1), jnp.min(t_exit, axis=-1)
+    shape = jnp.broadcast_shapes(o.shape[:-1], d.shape[:-1]) + (n_w.shape[0],)
+    key = jnp.zeros(shape, jnp.int32)
+    t_exit = jnp.full(shape, jnp.inf)
+    for p in range(n_w.shape[1]):
+        denom = _dot3(d[..., None, :], n_w[:, p])
+        num = c_w[:, p] - _dot3(o[..., None, :], n_w[:, p])
+        key, t_exit = _slab_update(key, t_exit, denom, num, p, pb)
+    return key, t_exit
 
 
 def _quad_hits(tables, R, centre, o, d, pb):
     """Same as `_poly_hits` for quadric entries (quadric surface = code P)."""
-    o_l = jnp.einsum("...i,gij->...gj", o, R) - jnp.einsum("gi,gij->gj", centre, R)
-    d_l = jnp.einsum("...i,gij->...gj", d, R)
-    if o_l.ndim < d_l.ndim:
-        o_l = jnp.broadcast_to(o_l, d_l.shape)
-    if d_l.ndim < o_l.ndim:
-        d_l = jnp.broadcast_to(d_l, o_l.shape)
+    Rt = jnp.swapaxes(R, -1, -2)                      # rows = local axes
+    o_l = _dot3((o[..., None, :] - centre)[..., None, :], Rt)   # (..., g, 3)
+    d_l = _dot3(d[..., None, None, :], Rt)
     q = tables.quad_q
     A = jnp.sum(q * d_l * d_l, -1)
     B = 2 * jnp.sum(q * o_l * d_l, -1)
@@ -324,20 +335,15 @@ def _quad_hits(tables, R, centre, o, d, pb):
     axial_in = (A <= 1e-12) & (C <= 0)  # along a cylinder's axis, inside it
     q0 = jnp.where(ok, (-B - sq) * inv, jnp.where(axial_in, -jnp.inf, jnp.inf))
     q1 = jnp.where(ok, (-B + sq) * inv, jnp.where(axial_in, jnp.inf, -jnp.inf))
-    # Cap planes in the entry frame.
-    denom = jnp.einsum("...gi,gpi->...gp", d_l, tables.quad_n)
-    num = tables.quad_c - jnp.einsum("...gi,gpi->...gp", o_l, tables.quad_n)
-    safe = jnp.where(denom == 0, 1.0, denom)
-    t = num / safe
-    t_enter = jnp.where(denom < 0, jnp.maximum(t, 0.0), 0.0)
-    t_exit = jnp.where(denom > 0, t, jnp.where((denom == 0) & (num < 0), -1.0, jnp.inf))
     low = (1 << pb) - 1
     qcode = low  # reserved plane code for "quadric surface"
-    cap_key = (jax.lax.bitcast_convert_type(t_enter, jnp.int32) & ~low) | jnp.arange(2)
-    cap_key = jnp.max(cap_key, -1)
-    q_key = (jax.lax.bitcast_convert_type(jnp.maximum(q0, 0.0), jnp.int32) & ~low) | qcode
-    key = jnp.maximum(cap_key, q_key)
-    return key, jnp.minimum(jnp.min(t_exit, -1), q1)
+    key = (jax.lax.bitcast_convert_type(jnp.maximum(q0, 0.0), jnp.int32) & ~low) | qcode
+    t_exit = q1
+    for p in range(2):  # cap planes in the entry frame
+        denom = _dot3(d_l, tables.quad_n[:, p])
+        num = tables.quad_c[:, p] - _dot3(o_l, tables.quad_n[:, p])
+        key, t_exit = _slab_update(key, t_exit, denom, num, p, pb)
+    return key, t_exit
 
 
 def _nearest(tables, poly, quad, o, d, znear):

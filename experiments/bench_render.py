@@ -1,0 +1,92 @@
+"""Frames/s of the JAX renderer: vmapped render of N envs at 96x96.
+
+python -m experiments.bench_render --num_envs 64 1024 4096 [--task=square]
+    [--shadows] [--chunk=512] [--quick]
+Times jit(vmap(render)) with block_until_ready, excluding compile. --chunk
+renders envs in lax.map batches of that size (bounds memory on big N).
+"""
+from __future__ import annotations
+
+import mjx_envs  # noqa: F401  (XLA flags before jax)
+
+import argparse  # noqa: E402
+import datetime  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from experiments import render_check as rc  # noqa: E402
+from mjx_envs import render as R  # noqa: E402
+
+
+def batched_render(tables, chunk: int | None):
+    """jit(params, inputs) -> (N, H, W, 3) uint8, optionally env-chunked."""
+    one = lambda a: R.render(tables, a[0], a[1])  # noqa: E731
+
+    def fn(params, inputs):
+        if chunk is None:
+            return jax.vmap(one)((params, inputs))
+        return jax.lax.map(one, (params, inputs), batch_size=chunk)
+    return jax.jit(fn)
+
+
+def make_batch(model, tables, n: int, seed: int = 0):
+    """n random states (tiled from a few) and per-env randomised params."""
+    datas = rc.random_states(model, min(n, 16), seed)
+    xs = [R.render_inputs(d) for d in datas]
+    xs = jax.tree.map(lambda *a: jnp.stack(a), *xs)
+    xs = jax.tree.map(lambda a: jnp.resize(a, (n,) + a.shape[1:]), xs)
+    p0 = R.default_render_params(tables)
+    key = jax.random.PRNGKey(seed)
+    params = jax.vmap(lambda k: R.RenderParams(
+        rgb=jnp.clip(p0.rgb + 0.1 * jax.random.normal(k, p0.rgb.shape), 0, 1),
+        light_dir=p0.light_dir, light_diffuse=p0.light_diffuse,
+        head_diffuse=p0.head_diffuse, ambient=p0.ambient,
+        cam_pos=0.002 * jax.random.normal(jax.random.fold_in(k, 1), (3,)),
+        cam_rot=0.02 * jax.random.normal(jax.random.fold_in(k, 2), (3,)),
+        fovy=p0.fovy))(jax.random.split(key, n))
+    return params, xs
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--num_envs", type=int, nargs="+", default=[64, 1024, 4096])
+    ap.add_argument("--task", default="test")
+    ap.add_argument("--size", type=int, default=96)
+    ap.add_argument("--shadows", action="store_true")
+    ap.add_argument("--chunk", type=int, default=None)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--quick", action="store_true", help="CPU smoke: N=8,64, 2 reps")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.num_envs, args.reps = [8, 64], 2
+    model, cam = rc.load_task(args.task)
+    tables = R.build_render_tables(model, cam, args.size, args.size, shadows=args.shadows)
+    dev = jax.devices()[0]
+    print(f"# {datetime.date.today()} {platform.node()} {dev.platform}:{dev.device_kind} "
+          f"jax {jax.__version__} task={args.task} size={args.size} shadows={args.shadows} "
+          f"chunk={args.chunk} prims={tables.num_prims} planes={tables.num_planes}")
+    print(f"{'num_envs':>9} {'compile_s':>10} {'ms/batch':>10} {'frames/s':>12}")
+    rows = []
+    for n in args.num_envs:
+        params, xs = make_batch(model, tables, n)
+        fn = batched_render(tables, args.chunk if args.chunk and args.chunk < n else None)
+        t0 = time.perf_counter()
+        fn(params, xs).block_until_ready()
+        compile_s = time.perf_counter() - t0
+        times = []
+        for _ in range(args.reps):
+            t0 = time.perf_counter()
+            fn(params, xs).block_until_ready()
+            times.append(time.perf_counter() - t0)
+        dt = float(np.median(times))
+        rows.append((n, compile_s, dt, n / dt))
+        print(f"{n:>9} {compile_s:>10.2f} {1e3 * dt:>10.2f} {n / dt:>12.0f}", flush=True)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
