@@ -1,0 +1,78 @@
+"""Success rate of the scripted privileged policy.
+
+    python -m experiments.oracle --task=trapezoid --episodes=100 --num_envs=100
+"""
+from __future__ import annotations
+
+import mjx_envs  # noqa: F401  (sets XLA flags before jax)
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_envs import env as env_lib, scripted, shapes, wrappers
+from experiments import validate
+
+
+def evaluate(task: str, episodes: int, num_envs: int, scheme_name: str = "s2p", seed: int = 0,
+             env_config: env_lib.EnvConfig | None = None) -> dict:
+    """Runs ceil(episodes / num_envs) rounds of full episodes; returns success and length."""
+    cfg = env_config or env_lib.EnvConfig(task=task)
+    env = env_lib.PegInHole(cfg)
+    scheme = wrappers.make_scheme(scheme_name)
+    senv = wrappers.SchemeEnv(env, scheme)
+    policy = scripted.scripted_policy(env, scheme)
+
+    def episode(rng):
+        state = senv.reset(rng)
+
+        def decision(carry, _):
+            state, success, length = carry
+            state = senv.step(state, policy)
+            success = success | state.env.metrics["success"]
+            return (state, success, length), state.env.metrics["blowup"]
+
+        (state, success, _), blowups = jax.lax.scan(
+            decision, (state, jnp.zeros((), bool), jnp.zeros((), jnp.int32)), None,
+            length=senv.decisions_per_episode)
+        return success, state.frames, jnp.any(blowups)
+
+    run = jax.jit(jax.vmap(episode))
+    rounds = -(-episodes // num_envs)
+    successes, lengths, blowups = [], [], []
+    key = jax.random.PRNGKey(seed)
+    for _ in range(rounds):
+        key, sub = jax.random.split(key)
+        s, n, b = jax.device_get(run(jax.random.split(sub, num_envs)))
+        successes.append(s), lengths.append(n), blowups.append(b)
+    successes = np.concatenate(successes)[:episodes]
+    lengths = np.concatenate(lengths)[:episodes]
+    blowups = np.concatenate(blowups)[:episodes]
+    return {"task": task, "episodes": int(episodes), "success_rate": float(successes.mean()),
+            "mean_length": float(lengths.mean()), "blowups": int(blowups.sum())}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="trapezoid", help=f"one of {', '.join(shapes.TASKS)}, or 'all'")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--num_envs", type=int, default=100)
+    p.add_argument("--scheme", default="s2p", help=f"one of {', '.join(wrappers.SCHEME_NAMES)}")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    tasks = shapes.TASKS if args.task == "all" else (validate.task(args.task),)
+    validate.positive_int("episodes", args.episodes)
+    validate.num_envs(args.num_envs)
+    print(f"{'task':<12} {'success':>8} {'mean len':>9} {'blowups':>8} {'seconds':>8}")
+    for task in tasks:
+        t0 = time.time()
+        r = evaluate(task, args.episodes, args.num_envs, args.scheme, args.seed)
+        print(f"{task:<12} {r['success_rate']:>8.2%} {r['mean_length']:>9.1f} {r['blowups']:>8d} "
+              f"{time.time() - t0:>8.1f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

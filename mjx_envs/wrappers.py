@@ -1,0 +1,166 @@
+"""Primitive schemes, frame stacking and auto-reset around `PegInHole` (one env; vmap it).
+
+A *scheme* is the sequence of primitives one agent decision executes
+(SPEC.md sections 3 and 6). Each primitive is one observation *stream*: the
+policy of that stream sees the frame stack, outputs an action for some of the
+command's components (a_x, a_y, a_z, a_r), and the env executes it for
+`repeat` env steps (action repeat), optionally as a planned sequence of
+sub-steps with masks (the DrQ-v2 locate-then-insert plan). After each
+primitive the newest frame is pushed on the stack, so S2P's two streams are
+windows of one timeline: o_loc(t) ends at the frame after the last insertion,
+o_ins(t) at the frame after the location step.
+
+Reward of a decision: the summed reward of the env steps of its last
+primitive (the paper stores the insertion step's reward; DrQ-v2's action
+repeat sums). If the episode ends in an earlier primitive, the later ones do
+nothing and the decision's reward is that primitive's.
+
+Auto-reset is delayed by one decision: a finished episode keeps its terminal
+state (and observation) until `auto_reset`, which the training loop calls at
+the next decision, so the replay can store the terminal observation.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mjx_envs.env import PegInHole, State
+
+ALL = (0, 1, 2, 3)      # a_x, a_y, a_z, a_r
+XY_R = (0, 1, 3)
+XYZ = (0, 1, 2)
+Z = (2,)
+
+
+@dataclasses.dataclass(frozen=True)
+class Primitive:
+    dims: tuple[int, ...]                       # command components the policy's action fills
+    plan: tuple[tuple[int, ...], ...] | None = None  # sub-steps, each the components it executes
+    repeat: int = 1
+
+    @property
+    def sub_steps(self) -> tuple[tuple[int, ...], ...]:
+        return self.plan if self.plan is not None else (self.dims,)
+
+    @property
+    def env_steps(self) -> int:
+        return self.repeat * len(self.sub_steps)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scheme:
+    name: str
+    streams: tuple[Primitive, ...]
+    frame_stack: int = 3
+
+    @property
+    def action_dims(self) -> tuple[int, ...]:
+        return tuple(len(p.dims) for p in self.streams)
+
+    @property
+    def env_steps_per_decision(self) -> int:
+        return sum(p.env_steps for p in self.streams)
+
+
+SCHEME_NAMES = ("s2p", "s2p_force", "s2p_sim2real", "drqv2", "drqv2_planned", "single")
+
+
+def make_scheme(name: str, action_repeat: int | None = None, frame_stack: int = 3) -> Scheme:
+    """The paper's primitive schemes by name; `action_repeat` None = the paper's default."""
+    def rep(default):
+        r = default if action_repeat is None else int(action_repeat)
+        if r < 1:
+            raise ValueError(f"action_repeat={action_repeat!r} must be >= 1")
+        return r
+    if name == "s2p":            # unconstrained: a_loc = (x, y, z, r), a_ins = (0, 0, z, 0)
+        streams = (Primitive(ALL, repeat=rep(1)), Primitive(Z, repeat=rep(1)))
+    elif name == "s2p_force":    # force-constrained: a_loc = (x, y, 0, r)
+        streams = (Primitive(XY_R, repeat=rep(1)), Primitive(Z, repeat=rep(1)))
+    elif name == "s2p_sim2real":  # a_loc = (x, y, z), a_ins = (0, 0, z)
+        streams = (Primitive(XYZ, repeat=rep(1)), Primitive(Z, repeat=rep(1)))
+    elif name == "drqv2":        # one policy, action repeat 2
+        streams = (Primitive(ALL, repeat=rep(2)),)
+    elif name == "drqv2_planned":  # one policy, planned (x, y, 0, r) -> (0, 0, z, 0), AR 1
+        streams = (Primitive(ALL, plan=(XY_R, Z), repeat=rep(1)),)
+    elif name == "single":       # one policy, one env step per decision (scripted policies, debugging)
+        streams = (Primitive(ALL, repeat=rep(1)),)
+    else:
+        raise ValueError(f"unknown scheme {name!r}; allowed: {', '.join(SCHEME_NAMES)}")
+    return Scheme(name=name, streams=streams, frame_stack=frame_stack)
+
+
+@struct.dataclass
+class SchemeState:
+    env: State
+    obs: jax.Array          # frame stack (frame_stack, *frame_shape) of the stream to act next
+    reward: jax.Array       # reward of the last finished primitive (see module doc)
+    done: jax.Array
+    first: jax.Array        # this decision starts an episode
+    rng: jax.Array
+    frames: jax.Array       # env steps executed since reset (for frame counting)
+
+
+def _push(stack: jax.Array, frame: jax.Array) -> jax.Array:
+    return jnp.concatenate([stack[1:], frame[None]], axis=0)
+
+
+class SchemeEnv:
+    """PegInHole driven one primitive at a time; pure functions of one env."""
+
+    def __init__(self, env: PegInHole, scheme: Scheme):
+        if env.config.max_episode_steps % scheme.env_steps_per_decision:
+            raise ValueError(f"max_episode_steps={env.config.max_episode_steps} is not a multiple of "
+                             f"the {scheme.env_steps_per_decision} env steps of a {scheme.name} decision")
+        self.env = env
+        self.scheme = scheme
+
+    @property
+    def decisions_per_episode(self) -> int:
+        return self.env.config.max_episode_steps // self.scheme.env_steps_per_decision
+
+    def reset(self, rng: jax.Array) -> SchemeState:
+        rng, key = jax.random.split(rng)
+        env_state = self.env.reset(key)
+        stack = jnp.repeat(env_state.obs[None], self.scheme.frame_stack, axis=0)
+        return SchemeState(env=env_state, obs=stack, reward=jnp.zeros(()), done=jnp.zeros((), bool),
+                           first=jnp.ones((), bool), rng=rng, frames=jnp.zeros((), jnp.int32))
+
+    def command(self, stream: int, action: jax.Array, sub_step: tuple[int, ...]) -> jax.Array:
+        """The 4-vector command of one sub-step of a primitive from the policy's action."""
+        prim = self.scheme.streams[stream]
+        cmd = jnp.zeros(4).at[jnp.asarray(prim.dims)].set(action)
+        mask = jnp.zeros(4).at[jnp.asarray(sub_step)].set(1.0)
+        return cmd * mask
+
+    def step_stream(self, state: SchemeState, stream: int, action: jax.Array) -> SchemeState:
+        """Execute primitive `stream` (static) with the policy's action; push the new frame."""
+        prim = self.scheme.streams[stream]
+        env_state, done = state.env, state.done
+        reward = jnp.zeros(())
+        executed = jnp.zeros((), bool)
+        frames = state.frames
+        for _ in range(prim.repeat):
+            for sub in prim.sub_steps:
+                nxt = self.env.step(env_state, self.command(stream, action, sub))
+                env_state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), env_state, nxt)
+                reward = reward + jnp.where(done, 0.0, nxt.reward)
+                executed = executed | ~done
+                frames = frames + (~done).astype(jnp.int32)
+                done = done | nxt.done
+        reward = jnp.where(executed, reward, state.reward)
+        return state.replace(env=env_state, obs=_push(state.obs, env_state.obs), reward=reward,
+                             done=done, first=jnp.zeros((), bool), frames=frames)
+
+    def step(self, state: SchemeState, policy_fn) -> SchemeState:
+        """One decision: each stream acts on its own observation via policy_fn(stream, obs, state)."""
+        for s in range(len(self.scheme.streams)):
+            state = self.step_stream(state, s, policy_fn(s, state.obs, state))
+        return state
+
+    def auto_reset(self, state: SchemeState) -> SchemeState:
+        """Reset the env if its episode ended (delayed by one decision; see module doc)."""
+        fresh = self.reset(state.rng)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(state.done, a, b), fresh, state)
