@@ -114,6 +114,11 @@ class PegInHole:
         self.hole_bottom = self.hole_top - np.array([0.0, 0.0, task.hole_depth])
         self._torque_limit = np.asarray(scene.TORQUE_LIMITS)
 
+    def _safe_data(self) -> mjx.Data:
+        """The nominal pose at rest: where a blown-up env is parked until its reset."""
+        data = mjx.make_data(self.mjx_model).replace(qpos=jnp.asarray(NOMINAL_QPOS))
+        return mjx.forward(self.mjx_model, data)
+
     # ----- observations -----
     def state_obs(self, data: mjx.Data) -> jax.Array:
         """Privileged observation: peg tip relative to the hole, yaw, velocities (debug, scripted policy)."""
@@ -173,8 +178,10 @@ class PegInHole:
         new_data = mjx.kinematics(self.mjx_model, new_data)  # poses of the new qpos for reward / render
         blowup = ~(jnp.all(jnp.isfinite(new_data.qpos)) & jnp.all(jnp.isfinite(new_data.qvel))
                    & (jnp.max(jnp.abs(new_data.qvel)) < cfg.max_joint_speed))
-        # A blown-up state never reaches reward or observation: keep the last good one, end the episode.
-        new_data = jax.tree_util.tree_map(lambda new, old: jnp.where(blowup, old, new), new_data, data)
+        # A blown-up state never reaches reward or observation: the env jumps to the
+        # nominal rest pose, the episode ends, and the next decision resets it.
+        new_data = jax.tree_util.tree_map(lambda safe, new: jnp.where(blowup, safe, new),
+                                          self._safe_data(), new_data)
         force = jnp.where(blowup, 0.0, self.contact_force(new_data))
         reward, success = self.reward(new_data, force)
         reward = jnp.where(blowup, 0.0, reward)
