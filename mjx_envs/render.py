@@ -61,6 +61,9 @@ class RenderTables:
     fovy: float
     znear: float
     light_dir: np.ndarray      # (3,) default light direction (travel dir)
+    light_diffuse: np.ndarray  # (3,) defaults below from the model's lights
+    head_diffuse: np.ndarray   # (3,)
+    ambient: np.ndarray        # (3,)
     shadows: bool = False
 
     @property
@@ -116,9 +119,9 @@ def default_render_params(tables: RenderTables) -> RenderParams:
     return RenderParams(
         rgb=f32(tables.rgb),
         light_dir=f32(tables.light_dir),
-        light_diffuse=f32([0.6, 0.6, 0.6]),
-        head_diffuse=f32([0.3, 0.3, 0.3]),
-        ambient=f32([0.15, 0.15, 0.15]),
+        light_diffuse=f32(tables.light_diffuse),
+        head_diffuse=f32(tables.head_diffuse),
+        ambient=f32(tables.ambient),
         cam_pos=f32(np.zeros(3)),
         cam_rot=f32(np.zeros(3)),
         fovy=f32(tables.fovy),
@@ -171,9 +174,13 @@ def _geom_rgba(model: mujoco.MjModel, g: int) -> np.ndarray:
 
 def build_render_tables(model: mujoco.MjModel, camera: str | int = 0,
                         height: int = 96, width: int = 96,
-                        shadows: bool = False,
+                        shadows: bool | None = None,
                         plane_extent: float = 10.0) -> RenderTables:
-    """Collects visible geoms as half-space polytopes and quadric entries."""
+    """Collects visible geoms as half-space polytopes and quadric entries.
+
+    Lighting defaults copy MuJoCo's: the first light (direction, diffuse,
+    castshadow -> `shadows` unless given), the headlight, summed ambients.
+    """
     if isinstance(camera, str):
         cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         if cam_id < 0:
@@ -219,9 +226,14 @@ def build_render_tables(model: mujoco.MjModel, camera: str | int = 0,
     poly_c = np.ones((len(polys), P))  # padding: 0.x <= 1, never binds
     for i, (_, n, c) in enumerate(polys):
         poly_n[i, :len(c)], poly_c[i, :len(c)] = n, c
-    light_dir = np.array([0.0, 0.0, -1.0])
+    light_dir, light_diffuse = np.array([0.0, 0.0, -1.0]), np.zeros(3)
+    ambient = np.asarray(model.vis.headlight.ambient, np.float64)
     if model.nlight:
         light_dir = np.asarray(model.light_dir[0], np.float64)
+        light_diffuse = np.asarray(model.light_diffuse[0], np.float64)
+        ambient = ambient + model.light_ambient.sum(0)
+        if shadows is None:
+            shadows = bool(model.light_castshadow[0])
     f32 = lambda x, shape: np.asarray(x, np.float32).reshape(shape)
     Gb = len(quads)
     return RenderTables(
@@ -238,7 +250,10 @@ def build_render_tables(model: mujoco.MjModel, camera: str | int = 0,
         fovy=float(model.cam_fovy[cam_id]),
         znear=float(model.vis.map.znear * model.stat.extent),
         light_dir=(light_dir / np.linalg.norm(light_dir)).astype(np.float32),
-        shadows=shadows,
+        light_diffuse=light_diffuse.astype(np.float32),
+        head_diffuse=np.asarray(model.vis.headlight.diffuse, np.float32),
+        ambient=ambient.astype(np.float32),
+        shadows=bool(shadows),
     )
 
 
@@ -324,17 +339,21 @@ def _quad_hits(tables, R, centre, o, d, pb):
     Rt = jnp.swapaxes(R, -1, -2)                      # rows = local axes
     o_l = _dot3((o[..., None, :] - centre)[..., None, :], Rt)   # (..., g, 3)
     d_l = _dot3(d[..., None, None, :], Rt)
-    q = tables.quad_q
-    A = jnp.sum(q * d_l * d_l, -1)
-    B = 2 * jnp.sum(q * o_l * d_l, -1)
-    C = jnp.sum(q * o_l * o_l, -1) - 1
-    disc = B * B - 4 * A * C
-    ok = (A > 1e-12) & (disc >= 0)
-    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-    inv = 1.0 / jnp.where(ok, 2 * A, 1.0)
-    axial_in = (A <= 1e-12) & (C <= 0)  # along a cylinder's axis, inside it
-    q0 = jnp.where(ok, (-B - sq) * inv, jnp.where(axial_in, -jnp.inf, jnp.inf))
-    q1 = jnp.where(ok, (-B + sq) * inv, jnp.where(axial_in, jnp.inf, -jnp.inf))
+    # Scaled coords (x' = sqrt(q) x): the quadric is |x'| <= 1. The
+    # discriminant via the ray's closest approach avoids B^2 - 4AC cancellation.
+    sq_q = np.sqrt(tables.quad_q)
+    os_, ds_ = o_l * sq_q, d_l * sq_q
+    A = _dot3(ds_, ds_)
+    ok_a = A > 1e-12
+    Bh = _dot3(os_, ds_)                          # half of B
+    s_mid = -Bh / jnp.where(ok_a, A, 1.0)         # closest approach parameter
+    perp = os_ + s_mid[..., None] * ds_
+    h2 = 1.0 - _dot3(perp, perp)                  # disc / A^2 * A
+    ok = ok_a & (h2 >= 0)
+    half = jnp.sqrt(jnp.maximum(h2, 0.0) / jnp.where(ok_a, A, 1.0))
+    axial_in = ~ok_a & (_dot3(os_, os_) <= 1)     # along a cylinder's axis, inside
+    q0 = jnp.where(ok, s_mid - half, jnp.where(axial_in, -jnp.inf, jnp.inf))
+    q1 = jnp.where(ok, s_mid + half, jnp.where(axial_in, jnp.inf, -jnp.inf))
     low = (1 << pb) - 1
     qcode = low  # reserved plane code for "quadric surface"
     key = (jax.lax.bitcast_convert_type(jnp.maximum(q0, 0.0), jnp.int32) & ~low) | qcode
@@ -397,7 +416,7 @@ def _camera(tables: RenderTables, params: RenderParams, data: Any):
     uu, vv = np.meshgrid(u, v)            # row 0 = top of the image
     d_cam = jnp.stack([uu.ravel() * th, vv.ravel() * th,
                        -jnp.ones(H * W)], -1)  # z = -1: t is view depth
-    return o, d_cam @ Rc.T
+    return o, Rc, d_cam @ Rc.T
 
 
 def render_with_segmentation(tables: RenderTables, params: RenderParams,
@@ -406,7 +425,7 @@ def render_with_segmentation(tables: RenderTables, params: RenderParams,
     H, W = tables.height, tables.width
     pb, gb = _bit_widths(tables)
     poly, quad = _poses(tables, data)
-    o, d = _camera(tables, params, data)
+    o, Rc, d = _camera(tables, params, data)
     key = _nearest(tables, poly, quad, o, d, tables.znear)   # (HW,)
     bg = key == jnp.iinfo(jnp.int32).max
     plane = key & ((1 << pb) - 1)
@@ -442,8 +461,7 @@ def render_with_segmentation(tables: RenderTables, params: RenderParams,
         eps = 1e-4
         lit = ~_any_hit(tables, poly, quad, x + eps * normal, -L, eps)
         lam = jnp.where(lit, lam, 0.0)
-    view = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
-    head = jnp.maximum(-jnp.sum(normal * view, -1), 0.0)
+    head = jnp.maximum(normal @ Rc[:, 2], 0.0)  # MuJoCo: along the view axis
     light = (params.ambient + lam[:, None] * params.light_diffuse
              + head[:, None] * params.head_diffuse)
     rgb = params.rgb[ridx] * light

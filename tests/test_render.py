@@ -67,11 +67,12 @@ def test_segmentation_matches_mujoco():
     if not ok:
         pytest.skip(why)
     model, tables = _scene()
-    datas = rc.random_states(model, 4, seed=1)
+    datas = rc.random_states(model, 6, seed=0)
     _, ours = rc.our_frames(model, datas, "wrist_cam", SIZE, SIZE)
     _, theirs = rc.mujoco_frames(model, datas, "wrist_cam", SIZE, SIZE)
-    for a, b in zip(ours, theirs):
-        assert rc.agreement(a, b) >= 0.97
+    agree = [rc.agreement(a, b) for a, b in zip(ours, theirs)]
+    assert min(agree) >= 0.97, agree
+    assert np.mean(agree) >= 0.99, agree  # measured 99.9%: edges only
     assert len(np.unique(ours)) >= 8  # the frames actually show the scene
 
 
