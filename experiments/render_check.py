@@ -130,7 +130,7 @@ def mujoco_frames(model, datas, camera, height, width):
     return np.stack(rgbs), np.stack(segs)
 
 
-def our_frames(model, datas, camera, height, width, shadows=True):
+def our_frames(model, datas, camera, height, width, shadows=None):
     """Our renderer, vmapped over the states."""
     tables = R.build_render_tables(model, camera, height, width, shadows=shadows)
     params = R.default_render_params(tables)
@@ -157,7 +157,8 @@ def main(argv=None):
     ap.add_argument("--out", default="/tmp/render_check")
     ap.add_argument("--num_states", type=int, default=20)
     ap.add_argument("--size", type=int, default=96)
-    ap.add_argument("--no_shadows", action="store_true")
+    ap.add_argument("--shadows", choices=["model", "on", "off"], default="model",
+                    help="model: follow the first light's castshadow, like MuJoCo")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     from PIL import Image
@@ -170,7 +171,8 @@ def main(argv=None):
         model, cam = load_task(task)
         datas = random_states(model, args.num_states, args.seed)
         H = W = args.size
-        ours, our_seg = our_frames(model, datas, cam, H, W, not args.no_shadows)
+        ours, our_seg = our_frames(model, datas, cam, H, W,
+                                    {"model": None, "on": True, "off": False}[args.shadows])
         theirs, their_seg = mujoco_frames(model, datas, cam, H, W)
         agree = [agreement(a, b) for a, b in zip(our_seg, their_seg)]
         mad = float(np.mean(np.abs(ours.astype(float) - theirs.astype(float))))

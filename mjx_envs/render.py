@@ -128,6 +128,27 @@ def default_render_params(tables: RenderTables) -> RenderParams:
     )
 
 
+def random_render_params(key: jax.Array, tables: RenderTables,
+                         rgb_noise: float = 0.1, light_noise: float = 0.2,
+                         cam_pos_noise: float = 0.002, cam_rot_noise: float = 0.02,
+                         fovy_noise: float = 1.0) -> RenderParams:
+    """Domain-randomised params around the defaults (jittable, per env)."""
+    p = default_render_params(tables)
+    k = jax.random.split(key, 6)
+    n = lambda i, shape: jax.random.normal(k[i], shape)  # noqa: E731
+    u = lambda i, shape: jax.random.uniform(k[i], shape, minval=-1, maxval=1)  # noqa: E731
+    return RenderParams(
+        rgb=jnp.clip(p.rgb + rgb_noise * n(0, p.rgb.shape), 0.0, 1.0),
+        light_dir=p.light_dir + light_noise * n(1, (3,)),
+        light_diffuse=p.light_diffuse * (1 + light_noise * u(2, ())),
+        head_diffuse=p.head_diffuse,
+        ambient=p.ambient * (1 + light_noise * u(3, ())),
+        cam_pos=cam_pos_noise * n(4, (3,)),
+        cam_rot=cam_rot_noise * n(5, (3,)),
+        fovy=p.fovy + fovy_noise * u(2, ()),
+    )
+
+
 # ----------------------------------------------------------------------------
 # Table construction (numpy, once per model).
 

@@ -187,3 +187,14 @@ def test_reads_mjx_data():
     a = jax.jit(lambda p, x: R.render(tables, p, x))(p0, dx)
     b = jax.jit(lambda p, x: R.render(tables, p, x))(p0, R.render_inputs(d))
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_random_params_vmap_per_env():
+    model, tables = _scene(shadows=False)
+    x = _inputs(model)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    params = jax.vmap(lambda k: R.random_render_params(k, tables))(keys)
+    xs = jax.tree.map(lambda a: jnp.stack([a] * 4), x)
+    imgs = np.asarray(jax.jit(jax.vmap(lambda p, x: R.render(tables, p, x)))(params, xs))
+    assert imgs.shape == (4, SIZE, SIZE, 3) and imgs.dtype == np.uint8
+    assert all(np.any(imgs[0] != imgs[i]) for i in range(1, 4))
