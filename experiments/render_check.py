@@ -73,13 +73,25 @@ def test_scene_model() -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(TEST_SCENE_XML)
 
 
-def load_task(task: str):
-    """(model, camera name) for a task; 'test' is the built-in scene."""
+def load_task(task: str, overview: bool = False):
+    """(model, camera name) for a task; 'test' is the built-in scene.
+
+    overview: add a fixed camera above the hole (tilted 0.35 rad) so the
+    fixture and hole are checked too, not only what the wrist camera sees.
+    """
     if task == "test":
         return test_scene_model(), "wrist_cam"
     from mjx_envs import scene  # the lead's scene builder
-    out = scene.build_model(task)
-    return (out[0] if isinstance(out, tuple) else out), "wrist_cam"
+    if not overview:
+        out = scene.build_model(task)
+        return (out[0] if isinstance(out, tuple) else out), "wrist_cam"
+    spec = scene.build_spec(scene.SceneConfig(task=task))[0]
+    x, y = scene.HOLE_XY
+    tilt = 0.35
+    spec.worldbody.add_camera(
+        name="overview", pos=(x, y - 0.16 * np.sin(tilt), scene.FIXTURE_HEIGHT + 0.16 * np.cos(tilt)),
+        quat=(np.cos(tilt / 2), np.sin(tilt / 2), 0.0, 0.0), fovy=45.0)
+    return spec.compile(), "overview"
 
 
 def random_states(model: mujoco.MjModel, num: int, seed: int = 0,
@@ -114,14 +126,16 @@ def random_states(model: mujoco.MjModel, num: int, seed: int = 0,
 def mujoco_frames(model, datas, camera, height, width):
     """MuJoCo RGB and geom-id segmentation (-1 = background or non-geom)."""
     r = mujoco.Renderer(model, height, width)
+    opt = mujoco.MjvOption()
+    opt.sitegroup[:] = 0  # sites are markers for code, not in the camera image
     rgbs, segs = [], []
     try:
         for d in datas:
             r.disable_segmentation_rendering()
-            r.update_scene(d, camera=camera)
+            r.update_scene(d, camera=camera, scene_option=opt)
             rgbs.append(r.render().copy())
             r.enable_segmentation_rendering()
-            r.update_scene(d, camera=camera)
+            r.update_scene(d, camera=camera, scene_option=opt)
             s = r.render()
             seg = np.where(s[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), s[..., 0], -1)
             segs.append(seg)
@@ -160,6 +174,8 @@ def main(argv=None):
     ap.add_argument("--shadows", choices=["model", "on", "off"], default="model",
                     help="model: follow the first light's castshadow, like MuJoCo")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--overview", action="store_true",
+                    help="render from a fixed camera above the hole instead of wrist_cam")
     args = ap.parse_args(argv)
     from PIL import Image
 
@@ -168,7 +184,7 @@ def main(argv=None):
     tasks = args.task.split(",")
     rows = []
     for task in tasks:
-        model, cam = load_task(task)
+        model, cam = load_task(task, args.overview)
         datas = random_states(model, args.num_states, args.seed)
         H = W = args.size
         ours, our_seg = our_frames(model, datas, cam, H, W,
@@ -179,7 +195,7 @@ def main(argv=None):
         for i in range(len(datas)):
             tile = np.concatenate([ours[i], theirs[i], _diff_image(our_seg[i], their_seg[i])], 1)
             Image.fromarray(tile).resize((tile.shape[1] * 3, tile.shape[0] * 3),
-                                         Image.NEAREST).save(out / f"{task}_{i:03d}.png")
+                                         Image.NEAREST).save(out / f"{task}{'_overview' if args.overview else ''}_{i:03d}.png")
         rows.append((task, np.mean(agree), np.min(agree), mad))
     print(f"{'task':<12} {'seg agree (mean)':>17} {'(min)':>8} {'mean |dRGB|':>12}")
     for task, mean, mn, mad in rows:

@@ -76,14 +76,15 @@ def test_segmentation_matches_mujoco():
     assert len(np.unique(ours)) >= 8  # the frames actually show the scene
 
 
-def test_lead_scene_matches_mujoco():
+@pytest.mark.parametrize("overview", [False, True])
+def test_lead_scene_matches_mujoco(overview):
     ok, why = _osmesa_ok()
     if not ok:
         pytest.skip(why)
     try:
-        model, cam = rc.load_task("square")
+        model, cam = rc.load_task("x_shape", overview)
     except Exception as e:  # noqa: BLE001
-        pytest.skip(f"mjx_envs.scene.build_model('square') not usable yet: {e!r}")
+        pytest.skip(f"mjx_envs.scene not usable yet: {e!r}")
     datas = rc.random_states(model, 2, seed=0)
     _, ours = rc.our_frames(model, datas, cam, SIZE, SIZE)
     _, theirs = rc.mujoco_frames(model, datas, cam, SIZE, SIZE)
