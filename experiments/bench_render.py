@@ -2,8 +2,9 @@
 
 python -m experiments.bench_render --num_envs 64 1024 4096 [--task=square]
     [--shadows] [--chunk=512] [--quick]
-Times jit(vmap(render)) with block_until_ready, excluding compile. --chunk
-renders envs in lax.map batches of that size (bounds memory on big N).
+Times jit(vmap(render)) with block_until_ready; first_call_s = compile + one
+run, excluded from ms/batch (median of --reps). --chunk renders envs in
+lax.map batches of that size (bounds memory on big N).
 """
 from __future__ import annotations
 
@@ -69,7 +70,7 @@ def main(argv=None):
     print(f"# {datetime.date.today()} {platform.node()} {dev.platform}:{dev.device_kind} "
           f"jax {jax.__version__} task={args.task} size={args.size} shadows={args.shadows} "
           f"chunk={args.chunk} prims={tables.num_prims} planes={tables.num_planes}")
-    print(f"{'num_envs':>9} {'compile_s':>10} {'ms/batch':>10} {'frames/s':>12}")
+    print(f"{'num_envs':>9} {'first_call_s':>12} {'ms/batch':>10} {'frames/s':>12}")
     rows = []
     for n in args.num_envs:
         params, xs = make_batch(model, tables, n)
@@ -84,7 +85,7 @@ def main(argv=None):
             times.append(time.perf_counter() - t0)
         dt = float(np.median(times))
         rows.append((n, compile_s, dt, n / dt))
-        print(f"{n:>9} {compile_s:>10.2f} {1e3 * dt:>10.2f} {n / dt:>12.0f}", flush=True)
+        print(f"{n:>9} {compile_s:>12.2f} {1e3 * dt:>10.2f} {n / dt:>12.0f}", flush=True)
     return rows
 
 

@@ -199,3 +199,20 @@ def test_random_params_vmap_per_env():
     imgs = np.asarray(jax.jit(jax.vmap(lambda p, x: R.render(tables, p, x)))(params, xs))
     assert imgs.shape == (4, SIZE, SIZE, 3) and imgs.dtype == np.uint8
     assert all(np.any(imgs[0] != imgs[i]) for i in range(1, 4))
+
+
+def test_render_inside_scan_and_bench_smoke():
+    from experiments import bench_render
+    model, tables = _scene(shadows=True)
+    x = _inputs(model)
+    p0 = R.default_render_params(tables)
+
+    def body(carry, dx):
+        moved = dataclasses.replace(x, geom_xpos=x.geom_xpos + dx)
+        return carry + R.render(tables, p0, moved).astype(jnp.int32).sum(), None
+
+    dxs = jnp.zeros((2,) + x.geom_xpos.shape)
+    total, _ = jax.jit(lambda d: jax.lax.scan(body, jnp.int32(0), d))(dxs)
+    assert int(total) > 0
+    rows = bench_render.main(["--num_envs", "2", "4", "--reps", "1", "--size", "16", "--chunk", "2"])
+    assert len(rows) == 2 and all(r[3] > 0 for r in rows)
