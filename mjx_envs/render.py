@@ -303,8 +303,8 @@ def _rodrigues(aa: jax.Array) -> jax.Array:
 
 def _poses(tables: RenderTables, data: Any):
     """World frames of polytopes and quadric entries, from data."""
-    xpos = jnp.reshape(data.geom_xpos, (-1, 3))
-    xmat = jnp.reshape(data.geom_xmat, (-1, 3, 3))
+    xpos = jnp.asarray(data.geom_xpos).reshape((-1, 3))
+    xmat = jnp.asarray(data.geom_xmat).reshape((-1, 3, 3))
     gid = tables.geom_ids
     pa = gid[tables.poly_geom] if tables.poly_geom.size else None
     qa = gid[tables.quad_geom] if tables.quad_geom.size else None
@@ -426,8 +426,8 @@ def _any_hit(tables, poly, quad, o, d, eps):
 
 
 def _camera(tables: RenderTables, params: RenderParams, data: Any):
-    cam_pos = jnp.reshape(data.cam_xpos, (-1, 3))[tables.cam_id]
-    cam_mat = jnp.reshape(data.cam_xmat, (-1, 3, 3))[tables.cam_id]
+    cam_pos = jnp.asarray(data.cam_xpos).reshape((-1, 3))[tables.cam_id]
+    cam_mat = jnp.asarray(data.cam_xmat).reshape((-1, 3, 3))[tables.cam_id]
     o = cam_pos + cam_mat @ params.cam_pos
     Rc = cam_mat @ _rodrigues(params.cam_rot)
     H, W = tables.height, tables.width
