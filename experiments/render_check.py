@@ -123,6 +123,21 @@ def random_states(model: mujoco.MjModel, num: int, seed: int = 0,
     return out
 
 
+def env_reset_states(task: str, model: mujoco.MjModel, num: int, seed: int = 0):
+    """MjData at the env's random reset poses (qpos from PegInHole.reset)."""
+    from mjx_envs import env as E  # the lead's env
+    peg = E.PegInHole(E.EnvConfig(task=task))
+    keys = jax.random.split(jax.random.PRNGKey(seed), num)
+    qpos = np.asarray(jax.jit(jax.vmap(lambda k: peg.reset(k).data.qpos))(keys))
+    out = []
+    for q in qpos:
+        d = mujoco.MjData(model)
+        d.qpos[:] = q
+        mujoco.mj_forward(model, d)
+        out.append(d)
+    return out
+
+
 def mujoco_frames(model, datas, camera, height, width):
     """MuJoCo RGB and geom-id segmentation (-1 = background or non-geom)."""
     r = mujoco.Renderer(model, height, width)
@@ -174,6 +189,8 @@ def main(argv=None):
     ap.add_argument("--shadows", choices=["model", "on", "off"], default="model",
                     help="model: follow the first light's castshadow, like MuJoCo")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--states", choices=["env", "perturb"], default="env",
+                    help="env: PegInHole.reset states (falls back to perturb)")
     ap.add_argument("--overview", action="store_true",
                     help="render from a fixed camera above the hole instead of wrist_cam")
     args = ap.parse_args(argv)
@@ -185,7 +202,15 @@ def main(argv=None):
     rows = []
     for task in tasks:
         model, cam = load_task(task, args.overview)
-        datas = random_states(model, args.num_states, args.seed)
+        datas, source = None, "qpos perturbation"
+        if task != "test" and args.states == "env":
+            try:
+                datas, source = env_reset_states(task, model, args.num_states, args.seed), "env reset"
+            except Exception as e:  # noqa: BLE001  (env still in progress)
+                print(f"# {task}: env reset unavailable ({e!r}); perturbing keyframe 0")
+        if datas is None:
+            datas = random_states(model, args.num_states, args.seed)
+        print(f"# {task}: {len(datas)} states from {source}, camera {cam}", flush=True)
         H = W = args.size
         ours, our_seg = our_frames(model, datas, cam, H, W,
                                     {"model": None, "on": True, "off": False}[args.shadows])
