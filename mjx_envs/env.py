@@ -113,11 +113,19 @@ class PegInHole:
         self.hole_top = np.array([*self.scene.hole_xy, self.scene.hole_surface_z])
         self.hole_bottom = self.hole_top - np.array([0.0, 0.0, task.hole_depth])
         self._torque_limit = np.asarray(scene.TORQUE_LIMITS)
+        self._safe = None
 
     def _safe_data(self) -> mjx.Data:
-        """The nominal pose at rest: where a blown-up env is parked until its reset."""
-        data = mjx.make_data(self.mjx_model).replace(qpos=jnp.asarray(NOMINAL_QPOS))
-        return mjx.forward(self.mjx_model, data)
+        """The nominal pose at rest: where a blown-up env is parked until its reset.
+
+        Computed with C MuJoCo (no XLA compile) and embedded as a constant.
+        """
+        if self._safe is None:
+            d = mujoco.MjData(self.mj_model)
+            d.qpos[:] = NOMINAL_QPOS
+            mujoco.mj_forward(self.mj_model, d)
+            self._safe = mjx.put_data(self.mj_model, d)
+        return self._safe
 
     # ----- observations -----
     def state_obs(self, data: mjx.Data) -> jax.Array:
