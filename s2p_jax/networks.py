@@ -10,6 +10,7 @@ import math
 from typing import Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 # DrQ-v2 `utils.weight_init`: orthogonal weights, zero bias; conv with relu gain.
@@ -22,29 +23,63 @@ def _dense(features: int, name: str | None = None) -> nn.Dense:
     return nn.Dense(features, kernel_init=_linear_init, bias_init=_zeros, name=name)
 
 
+class Conv3x3S2(nn.Module):
+    """Conv 3x3, stride 2, pad 1 (params named and shaped as nn.Conv's).
+
+    impl "xla": lax.conv_general_dilated (cuDNN on GPU). impl "im2col": nine
+    strided slices + one matmul; same function and params, but its gradient
+    stays fast inside lax.scan on XLA:CPU, where the conv gradient is ~10x
+    slower inside a loop body than outside (measured, jax 0.10.2).
+    """
+
+    features: int
+    dtype: str = "float32"
+    impl: str = "xla"
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        cin = x.shape[-1]
+        k = self.param("kernel", _conv_init, (3, 3, cin, self.features), jnp.float32)
+        b = self.param("bias", _zeros, (self.features,), jnp.float32)
+        dtype = jnp.dtype(self.dtype)
+        x, k = x.astype(dtype), k.astype(dtype)
+        if self.impl == "xla":
+            y = jax.lax.conv_general_dilated(
+                x, k, window_strides=(2, 2), padding=((1, 1), (1, 1)),
+                dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        elif self.impl == "im2col":
+            h, w = x.shape[1], x.shape[2]
+            ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+            xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+            cols = [xp[:, i:i + 2 * ho - 1:2, j:j + 2 * wo - 1:2, :]
+                    for i in range(3) for j in range(3)]
+            y = jnp.concatenate(cols, -1) @ k.reshape(9 * cin, self.features)
+        else:
+            raise ValueError(f"conv_impl {self.impl!r}: use 'xla' or 'im2col'")
+        return y + b.astype(dtype)
+
+
 class Encoder(nn.Module):
     """Conv stack on a uint8 frame stack (..., S, H, W, 3) -> flat features.
 
-    Frames are stacked to channels (S*3), scaled x/255 - 0.5 (DrQ-v2). Conv
-    3x3, stride 2, pad 1, ReLU after every layer. `conv_dtype` sets the conv
-    compute dtype (bf16 option); parameters and the output stay float32.
+    Frames are stacked to channels (S*3, frame-major), scaled x/255 - 0.5
+    (DrQ-v2). Conv 3x3, stride 2, pad 1, ReLU after every layer.
+    `conv_dtype` sets the conv compute dtype (bf16 option); parameters and
+    the output stay float32.
     """
 
     channels: Sequence[int] = (32, 64, 128, 256)
     conv_dtype: str = "float32"
+    conv_impl: str = "xla"
 
     @nn.compact
     def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
         *batch, s, h, w, c = obs.shape
         x = obs.reshape((-1, s, h, w, c))
         x = jnp.moveaxis(x, 1, 3).reshape((-1, h, w, s * c))  # (B, H, W, S*3)
-        dtype = jnp.dtype(self.conv_dtype)
-        x = (x.astype(jnp.float32) / 255.0 - 0.5).astype(dtype)
+        x = x.astype(jnp.float32) / 255.0 - 0.5
         for i, ch in enumerate(self.channels):
-            x = nn.Conv(ch, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)),
-                        kernel_init=_conv_init, bias_init=_zeros, dtype=dtype,
-                        param_dtype=jnp.float32, name=f"conv_{i}")(x)
-            x = nn.relu(x)
+            x = nn.relu(Conv3x3S2(ch, self.conv_dtype, self.conv_impl, name=f"conv_{i}")(x))
         x = x.astype(jnp.float32)
         return x.reshape((*batch, -1))
 

@@ -209,3 +209,13 @@ def test_bf16_conv_runs():
     out, m = jax.jit(common.update_many, static_argnums=4)(state, rb, jax.random.key(1), 0, 2)
     assert np.isfinite(float(m["critic_loss"]))
     assert out.params["encoder"]["conv_0"]["kernel"].dtype == jnp.float32
+
+
+def test_im2col_conv_equals_xla_conv():
+    from s2p_jax.networks import Encoder
+    x = jnp.asarray(np.random.default_rng(0).integers(0, 256, (3, 2, 3, 17, 16, 3), dtype=np.uint8))
+    p = Encoder((4, 8), conv_impl="xla").init(jax.random.key(0), x)
+    a = Encoder((4, 8), conv_impl="xla").apply(p, x)
+    b = Encoder((4, 8), conv_impl="im2col").apply(p, x)
+    assert a.shape == (3, 2, 8 * 5 * 4)
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)

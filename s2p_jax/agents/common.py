@@ -50,6 +50,7 @@ class DrQV2Config:
     hidden_dims: tuple = (1024, 1024)
     num_q: int = 2                                      # Q heads per stream
     conv_dtype: str = "float32"                         # "bfloat16" to measure
+    conv_impl: str = "xla"                              # "im2col": fast in lax.scan on CPU
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,7 +89,7 @@ class AgentState:
 
 def modules(spec: AgentSpec):
     c = spec.config
-    enc = Encoder(tuple(c.channels), c.conv_dtype)
+    enc = Encoder(tuple(c.channels), c.conv_dtype, c.conv_impl)
     actors = tuple(Actor(a, c.feature_dim, tuple(c.hidden_dims)) for a in spec.action_dims)
     critic = Critic(c.feature_dim, tuple(c.hidden_dims), c.num_q)
     return enc, actors, critic
@@ -162,7 +163,7 @@ def init(rng: jax.Array, spec: AgentSpec) -> AgentState:
     params = {"encoder": enc_params, "actor": actor_params, "critic": critic_params}
     opt = optax.adam(spec.config.lr)
     return AgentState(
-        params=params, target_critic=critic_params,
+        params=params, target_critic=jax.tree.map(jnp.copy, critic_params),  # own buffers: donatable
         critic_opt=opt.init({"encoder": enc_params, "critic": critic_params}),
         actor_opt=opt.init(actor_params), spec=spec)
 
