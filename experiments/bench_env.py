@@ -22,7 +22,7 @@ from mjx_envs import env as env_lib
 
 
 def bench(task: str, num_envs: int, steps: int, **env_overrides) -> dict:
-    env = env_lib.PegInHole(env_lib.EnvConfig(task=task, **env_overrides))
+    env = env_lib.PegInHole(env_lib.EnvConfig(task=task, observation="state", **env_overrides))
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))
 
     @jax.jit

@@ -20,7 +20,7 @@ from experiments import validate
 def evaluate(task: str, episodes: int, num_envs: int, scheme_name: str = "s2p", seed: int = 0,
              env_config: env_lib.EnvConfig | None = None) -> dict:
     """Runs ceil(episodes / num_envs) rounds of full episodes; returns success and length."""
-    cfg = env_config or env_lib.EnvConfig(task=task)
+    cfg = env_config or env_lib.EnvConfig(task=task, observation="state")
     env = env_lib.PegInHole(cfg)
     scheme = wrappers.make_scheme(scheme_name)
     senv = wrappers.SchemeEnv(env, scheme)

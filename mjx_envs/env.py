@@ -12,7 +12,7 @@ it (see `wrappers.AutoReset`), so the terminal observation is kept.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +21,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from mjx_envs import osc, scene, shapes
+from mjx_envs import osc, render, scene, shapes
 
 # Nominal arm pose: peg tip 40 mm above the hole centre, peg upright, yaw 0
 # (solved once with C MuJoCo on the planar sub-chain q2, q4, q6, q7).
@@ -66,6 +66,9 @@ class EnvConfig:
     workspace_high: tuple[float, float, float] = (0.05, 0.05, 0.10)
     yaw_limit: float = 0.6
     max_joint_speed: float = 10.0    # rad/s; above this the state counts as blown up
+    observation: str = "pixels"      # "pixels": wrist-camera RGB; "state": privileged vector
+    image_size: int = 96
+    shadows: bool = False
     osc: osc.OSCConfig = osc.OSCConfig()
     reward: RewardConfig = RewardConfig()
 
@@ -81,6 +84,10 @@ class EnvConfig:
         for name in ("substeps", "max_episode_steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be a positive integer")
+        if self.observation not in ("pixels", "state"):
+            raise ValueError(f"observation={self.observation!r}; allowed: pixels, state")
+        if not (8 <= int(self.image_size) <= 512):
+            raise ValueError(f"image_size={self.image_size!r} must be in [8, 512]")
         if self.timestep <= 0:
             raise ValueError(f"timestep={self.timestep!r} must be > 0")
 
@@ -96,16 +103,24 @@ class State:
 
 
 class PegInHole:
-    """The single-env peg-in-hole task on MJX (a frozen config plus compiled model)."""
+    """The single-env peg-in-hole task on MJX (a frozen config plus compiled model).
 
-    def __init__(self, config: EnvConfig = EnvConfig(), render_fn: Callable | None = None):
+    With `observation="pixels"` the observation is the wrist camera's uint8 RGB
+    frame (H, W, 3) from `mjx_envs.render`; the per-env `RenderParams` live in
+    `State.info["render_params"]` so domain randomisation never recompiles.
+    """
+
+    def __init__(self, config: EnvConfig = EnvConfig()):
         config.validate()
         self.config = config
         self.mj_model, self.scene = scene.build_model(config.scene_config())
         if self.mj_model.nv != 7:
             raise AssertionError("the OSC assumes the 7 arm joints are the only dofs")
         self.mjx_model = mjx.put_model(self.mj_model)
-        self.render_fn = render_fn
+        self.render_tables = None
+        if config.observation == "pixels":
+            self.render_tables = render.build_render_tables(
+                self.mj_model, "wrist_cam", config.image_size, config.image_size, shadows=config.shadows)
         task = self.scene.task
         rc = config.reward
         self.w_insert = rc.w_insert if rc.w_insert is not None else INSERTION_WEIGHTS.get(config.task, 40.0)
@@ -113,18 +128,16 @@ class PegInHole:
         self.hole_top = np.array([*self.scene.hole_xy, self.scene.hole_surface_z])
         self.hole_bottom = self.hole_top - np.array([0.0, 0.0, task.hole_depth])
         self._torque_limit = np.asarray(scene.TORQUE_LIMITS)
-        self._safe = None
+        safe = mujoco.MjData(self.mj_model)
+        safe.qpos[:] = NOMINAL_QPOS
+        mujoco.mj_forward(self.mj_model, safe)
+        self._safe = jax.device_get(mjx.put_data(self.mj_model, safe))
 
     def _safe_data(self) -> mjx.Data:
         """The nominal pose at rest: where a blown-up env is parked until its reset.
 
         Computed with C MuJoCo (no XLA compile) and embedded as a constant.
         """
-        if self._safe is None:
-            d = mujoco.MjData(self.mj_model)
-            d.qpos[:] = NOMINAL_QPOS
-            mujoco.mj_forward(self.mj_model, d)
-            self._safe = mjx.put_data(self.mj_model, d)
         return self._safe
 
     # ----- observations -----
@@ -137,13 +150,17 @@ class PegInHole:
         vel = jac @ data.qvel
         return jnp.concatenate([tip - self.hole_top, yaw[None], vel[:3], vel[5:6]])
 
+    def default_render_params(self) -> render.RenderParams | None:
+        return None if self.render_tables is None else render.default_render_params(self.render_tables)
+
     def observe(self, data: mjx.Data, info: dict) -> jax.Array:
-        if self.render_fn is None:
+        if self.render_tables is None:
             return self.state_obs(data)
-        return self.render_fn(data, info)
+        return render.render(self.render_tables, info["render_params"], data)
 
     # ----- reset -----
-    def reset(self, rng: jax.Array) -> State:
+    def reset(self, rng: jax.Array, render_params: render.RenderParams | None = None) -> State:
+        """A random start (SPEC.md section 1); `render_params` default to the model's look."""
         cfg = self.config
         rng, key_pos, key_yaw = jax.random.split(rng, 3)
         offset = jax.random.uniform(key_pos, (3,), minval=-1.0, maxval=1.0) * jnp.asarray(cfg.reset_pos_range)
@@ -155,6 +172,8 @@ class PegInHole:
         data = mjx.forward(self.mjx_model, data.replace(qpos=qpos))
         info = {"rng": rng, "steps": jnp.zeros((), jnp.int32), "target_pos": tip_des,
                 "target_yaw": yaw}
+        if self.render_tables is not None:
+            info["render_params"] = render_params if render_params is not None else self.default_render_params()
         metrics = self._metrics(data, jnp.zeros(3), blowup=jnp.zeros((), bool))
         reward, _ = self.reward(data, jnp.zeros(3))
         return State(data=data, obs=self.observe(data, info), reward=reward,

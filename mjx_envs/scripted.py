@@ -33,9 +33,9 @@ def scripted_command(env: PegInHole, state_obs: jnp.ndarray, cfg: ScriptedConfig
 
 
 def scripted_policy(env: PegInHole, scheme: Scheme, cfg: ScriptedConfig = ScriptedConfig()):
-    """policy_fn(stream, obs_stack, state) for `SchemeEnv.step` on privileged observations."""
+    """policy_fn(stream, obs_stack, state) for `SchemeEnv.step`; reads the privileged state."""
     def policy(stream, obs_stack, state):
-        del state
-        cmd = scripted_command(env, obs_stack[-1], cfg)
+        del obs_stack
+        cmd = scripted_command(env, env.state_obs(state.env.data), cfg)
         return cmd[jnp.asarray(scheme.streams[stream].dims)]
     return policy

@@ -13,6 +13,7 @@ from mjx_envs import env as env_lib, osc, scripted, shapes, wrappers
 
 @functools.lru_cache(maxsize=None)
 def make_env(task="square", **overrides):
+    overrides.setdefault("observation", "state")
     return env_lib.PegInHole(env_lib.EnvConfig(task=task, **overrides))
 
 
@@ -76,7 +77,7 @@ def test_rj45_insertion_weight_and_force_penalty():
     d = place(env, (0.0, 0.0, -0.010))
     np.testing.assert_allclose(float(env.reward(d, jnp.zeros(3))[0]), 4 + 70 * 0.010, rtol=1e-4)
     penalised = env_lib.PegInHole(env_lib.EnvConfig(
-        task="x_shape", reward=env_lib.RewardConfig(force_penalty=True)))
+        task="x_shape", observation="state", reward=env_lib.RewardConfig(force_penalty=True)))
     d = place(penalised, (0.01, 0.0, 0.02))
     base = float(penalised.reward(d, jnp.zeros(3))[0])
     below = float(penalised.reward(d, jnp.array([0.0, 0.0, 14.0]))[0])

@@ -1,0 +1,79 @@
+"""Primitive schemes, frame stacks of both S2P streams, delayed auto-reset, errors."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_envs import env as env_lib, wrappers
+
+from test_env import make_env
+
+
+def test_scheme_shapes():
+    s2p = wrappers.make_scheme("s2p")
+    assert s2p.action_dims == (4, 1) and s2p.env_steps_per_decision == 2
+    assert wrappers.make_scheme("s2p_force").action_dims == (3, 1)
+    assert wrappers.make_scheme("s2p_sim2real").action_dims == (3, 1)
+    assert wrappers.make_scheme("drqv2").env_steps_per_decision == 2
+    assert wrappers.make_scheme("drqv2_planned").env_steps_per_decision == 2
+    assert wrappers.make_scheme("s2p", action_repeat=2).env_steps_per_decision == 4
+    with pytest.raises(ValueError, match="unknown scheme 'maple'; allowed: s2p"):
+        wrappers.make_scheme("maple")
+
+
+def test_commands_mask_the_primitive_components():
+    env = make_env()
+    senv = wrappers.SchemeEnv(env, wrappers.make_scheme("s2p_force"))
+    np.testing.assert_allclose(senv.command(0, jnp.array([0.1, 0.2, 0.3]), (0, 1, 3)), [0.1, 0.2, 0, 0.3])
+    np.testing.assert_allclose(senv.command(1, jnp.array([-0.5]), (2,)), [0, 0, -0.5, 0])
+    planned = wrappers.SchemeEnv(env, wrappers.make_scheme("drqv2_planned"))
+    a = jnp.array([0.1, 0.2, 0.3, 0.4])
+    np.testing.assert_allclose(planned.command(0, a, (0, 1, 3)), [0.1, 0.2, 0, 0.4])
+    np.testing.assert_allclose(planned.command(0, a, (2,)), [0, 0, 0.3, 0])
+
+
+def test_s2p_streams_share_one_frame_timeline_and_reset_fills_stack():
+    env = make_env("square", observation="pixels", image_size=24)
+    senv = wrappers.SchemeEnv(env, wrappers.make_scheme("s2p"))
+    state = jax.jit(senv.reset)(jax.random.PRNGKey(0))
+    stack0 = np.asarray(state.obs)
+    assert stack0.shape == (3, 24, 24, 3) and stack0.dtype == np.uint8
+    assert np.all(stack0 == stack0[:1]), "reset fills the stack with the first frame"
+    loc = jax.jit(lambda s: senv.step_stream(s, 0, jnp.array([1.0, 0.0, -1.0, 0.0])))(state)
+    o_ins = np.asarray(loc.obs)
+    np.testing.assert_array_equal(o_ins[:2], stack0[1:])       # shifted window
+    assert np.abs(o_ins[2].astype(int) - o_ins[1]).sum() > 0    # the peg moved: new frame
+    ins = jax.jit(lambda s: senv.step_stream(s, 1, jnp.array([-1.0])))(loc)
+    np.testing.assert_array_equal(np.asarray(ins.obs)[:2], o_ins[1:])
+    assert int(ins.frames) == 2 and not bool(ins.first)
+
+
+def test_done_episode_is_frozen_until_auto_reset():
+    env = make_env()
+    senv = wrappers.SchemeEnv(env, wrappers.make_scheme("s2p"))
+    state = senv.reset(jax.random.PRNGKey(1))
+    state = state.replace(done=jnp.ones((), bool), reward=jnp.float32(10.0))
+    after = jax.jit(lambda s: senv.step_stream(s, 0, jnp.ones(4)))(state)
+    np.testing.assert_array_equal(np.asarray(after.env.data.qpos), np.asarray(state.env.data.qpos))
+    assert float(after.reward) == 10.0 and int(after.frames) == 0  # reward of the ending primitive kept
+    fresh = jax.jit(senv.auto_reset)(after)
+    assert bool(fresh.first) and not bool(fresh.done)
+    assert not np.allclose(np.asarray(fresh.env.data.qpos), np.asarray(state.env.data.qpos))
+
+
+def test_bad_configs_name_allowed_values():
+    with pytest.raises(ValueError, match="unknown task 'hexagon'; allowed: square"):
+        env_lib.EnvConfig(task="hexagon").validate()
+    with pytest.raises(ValueError, match="clearance 0.02 m out of range"):
+        env_lib.EnvConfig(clearance=0.02).validate()
+    with pytest.raises(ValueError, match="not a multiple"):
+        wrappers.SchemeEnv(make_env(max_episode_steps=201), wrappers.make_scheme("s2p"))
+
+
+def test_cli_errors_are_one_line(capsys):
+    from experiments import oracle
+    for argv, msg in [(["--task=hexagon"], "unknown task 'hexagon'; allowed: square"),
+                      (["--num_envs=0"], "--num_envs=0 must be an integer in [1, 65536]")]:
+        with pytest.raises(SystemExit) as e:
+            oracle.main(argv)
+        assert msg in str(e.value) and "\n" not in str(e.value)
