@@ -1,0 +1,123 @@
+"""Learner throughput: ms per update, FLOPs per update, achieved TFLOP/s.
+
+    python -m experiments.bench_learner                # GPU: batch 256, 96x96, 50 updates
+    python -m experiments.bench_learner --quick        # CPU smoke run
+    python -m experiments.bench_learner --conv_dtype float32,bfloat16
+
+Times `update_many` (sample -> augment -> critic -> actor -> Polyak, in one
+lax.scan of --updates updates, state donated), block_until_ready, compile
+excluded. FLOPs come from XLA's cost analysis of ONE compiled `update` plus
+one `sample` (cost analysis counts a while-loop body once, so the scan's own
+number is not per update). S2P = two streams, four Q heads; DrQ-v2 = one
+stream, two Q heads; paper-default widths.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from s2p_jax import replay as R
+from s2p_jax.agents import common, drqv2, s2p_drqv2
+
+
+def _flops(compiled) -> float:
+    ca = compiled.cost_analysis()
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0] if ca else {}
+    return float((ca or {}).get("flops", float("nan")))
+
+
+def _spec(agent: str, res: int, cfg: common.DrQV2Config):
+    obs = (3, res, res, 3)
+    return s2p_drqv2.make_spec(obs, 4, 1, cfg) if agent == "s2p" else drqv2.make_spec(obs, 4, cfg)
+
+
+def _replay(spec, num_envs=2, slots=64, seed=0):
+    """A small buffer of random frames with episodes of 20 decisions."""
+    rng = np.random.default_rng(seed)
+    rb = R.init(spec.replay_config(num_envs, slots))
+    add = jax.jit(R.add)
+    shape = (num_envs, spec.num_streams, *spec.obs_shape[1:])
+    for t in range(slots):
+        rb = add(rb, rng.integers(0, 256, shape, dtype=np.uint8),
+                 rng.uniform(-1, 1, (num_envs, spec.action_dim)).astype(np.float32),
+                 rng.normal(size=num_envs).astype(np.float32), np.ones(num_envs, np.float32),
+                 np.full(num_envs, t % 21 == 0), np.full(num_envs, t % 21 == 20))
+    return rb
+
+
+def bench_one(agent: str, conv_dtype: str, conv_impl: str, batch: int, res: int,
+              updates: int, repeats: int) -> dict:
+    cfg = dataclasses.replace(common.DrQV2Config(), batch_size=batch, conv_dtype=conv_dtype,
+                              conv_impl=conv_impl)
+    spec = _spec(agent, res, cfg)
+    state = common.init(jax.random.key(0), spec)
+    rb = _replay(spec)
+    step = jnp.int32(10_000)
+
+    many = jax.jit(common.update_many, static_argnums=4, donate_argnums=0)
+    t0 = time.perf_counter()
+    compiled = many.lower(state, rb, jax.random.key(1), step, updates).compile()
+    compile_s = time.perf_counter() - t0
+
+    batch0 = R.sample(rb, jax.random.key(2), batch, cfg.nstep, cfg.gamma)
+    f_upd = _flops(jax.jit(common.update).lower(state, batch0, jax.random.key(3), step).compile())
+    f_smp = _flops(jax.jit(R.sample, static_argnums=(2, 3, 4)).lower(
+        rb, jax.random.key(2), batch, cfg.nstep, cfg.gamma).compile())
+    flops = f_upd + f_smp
+
+    state, m = compiled(state, rb, jax.random.key(4), step)       # warm-up
+    jax.block_until_ready((state, m))
+    times = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        state, m = compiled(state, rb, jax.random.key(5 + r), step)
+        jax.block_until_ready((state, m))
+        times.append((time.perf_counter() - t0) / updates)
+    ms = 1e3 * statistics.median(times)
+    return dict(agent=agent, conv_dtype=conv_dtype, conv_impl=conv_impl, batch=batch, res=res,
+                updates=updates, ms=ms, gflop=flops / 1e9, tflops=flops / (ms * 1e-3) / 1e12,
+                compile_s=compile_s, finite=bool(np.isfinite(float(m["critic_loss"]))))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="bench_learner", description=__doc__.splitlines()[0])
+    p.add_argument("--agents", default="s2p,drqv2")
+    p.add_argument("--conv_dtype", default="float32", help="comma list: float32,bfloat16")
+    p.add_argument("--conv_impl", default="auto", help="xla | im2col | auto (im2col on CPU)")
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--res", type=int, default=96)
+    p.add_argument("--updates", type=int, default=50)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--quick", action="store_true", help="2 updates x 1 repeat (CPU smoke run)")
+    a = p.parse_args(argv)
+    if a.quick:
+        a.updates, a.repeats = 2, 1
+    impl = a.conv_impl
+    if impl == "auto":
+        impl = "im2col" if jax.default_backend() == "cpu" else "xla"
+    dev = jax.devices()[0]
+    print(f"# jax {jax.__version__} on {dev.platform}:{getattr(dev, 'device_kind', '?')}, "
+          f"batch {a.batch}, {a.res}x{a.res}, {a.updates} updates/scan, median of {a.repeats}")
+    hdr = f"{'agent':6} {'conv':9} {'impl':6} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
+    print(hdr)
+    print("-" * len(hdr))
+    rows = []
+    for agent in a.agents.split(","):
+        for dt in a.conv_dtype.split(","):
+            r = bench_one(agent, dt, impl, a.batch, a.res, a.updates, a.repeats)
+            rows.append(r)
+            print(f"{r['agent']:6} {r['conv_dtype']:9} {r['conv_impl']:6} {r['ms']:9.2f} "
+                  f"{r['gflop']:10.2f} {r['tflops']:8.3f} {r['compile_s']:9.1f}"
+                  + ("" if r["finite"] else "  (non-finite loss!)"), flush=True)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
