@@ -1,0 +1,63 @@
+"""Orbax checkpoints of the whole train state (agent, envs, replay, rngs) plus JSON metadata.
+
+Layout: `<run_dir>/checkpoints/<step>/{state,meta}` (orbax CheckpointManager,
+step = chunks done). Saves are synchronous: the next chunk donates the state's
+buffers, so the write must be finished before it runs. The replay buffer is in
+the state, so a checkpoint is about the replay's size (replay.buffer_bytes).
+"""
+from __future__ import annotations
+
+import os
+
+import jax
+import orbax.checkpoint as ocp
+
+
+class CheckpointError(RuntimeError):
+    """A missing or unreadable checkpoint (one-line message)."""
+
+
+class Checkpointer:
+    def __init__(self, directory: str, max_to_keep: int = 2, create: bool = True):
+        self.directory = os.path.abspath(directory)
+        if not create and not os.path.isdir(self.directory):
+            raise CheckpointError(f"no checkpoint directory {self.directory}")
+        options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=create,
+                                               enable_async_checkpointing=False)
+        self._mngr = ocp.CheckpointManager(self.directory, options=options,
+                                           item_names=("state", "meta"))
+
+    def latest_step(self) -> int | None:
+        return self._mngr.latest_step()
+
+    def all_steps(self) -> list[int]:
+        return list(self._mngr.all_steps())
+
+    def save(self, step: int, state, meta: dict) -> None:
+        """Write and wait; an existing step is overwritten only by the same step number."""
+        self._mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                                       meta=ocp.args.JsonSave(meta)), force=True)
+        self._mngr.wait_until_finished()
+
+    def restore(self, abstract_state, step: int | None = None):
+        """(state, meta) of `step` (latest if None) onto abstract_state's shapes and shardings."""
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"no checkpoint in {self.directory}")
+        target = jax.tree.map(_abstract, abstract_state)
+        try:
+            out = self._mngr.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()))
+        except Exception as e:  # orbax raises many types for truncated / mismatched files
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise CheckpointError(f"checkpoint {step} in {self.directory} is unreadable "
+                                  f"({type(e).__name__}: {msg[:200]})") from None
+        return out["state"], dict(out["meta"])
+
+    def close(self) -> None:
+        self._mngr.close()
+
+
+def _abstract(x):
+    sharding = getattr(x, "sharding", None)
+    return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)

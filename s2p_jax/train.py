@@ -1,0 +1,282 @@
+"""The compiled training loop: act -> env step per stream -> replay insert -> UTD updates.
+
+PureJaxRL style: `make_train(env, agent, spec, config)` returns pure functions
+`init(keys)`, `run_chunk(state)` and `evaluate(agent, keys)`. `run_chunk` is
+one jitted, donated `lax.scan` over `config.chunk_iters` vector steps; Python
+only runs between chunks (logging, evaluation, checkpoints), and nothing
+leaves the device inside a chunk.
+
+Every per-seed quantity carries a leading seed axis (`jax.vmap` over seeds),
+so `num_seeds` seeds train in one program. The vector-step counter
+`TrainState.iteration` is outside that vmap: it is the same for every seed,
+which keeps the warm-up gate a real `lax.cond` (a batched predicate would turn
+it into a select that runs the update branch anyway).
+
+The env side is a protocol, not an import (s2p_jax knows nothing of MuJoCo):
+`EnvFns` holds single-env pure functions and the env state must expose `.obs`
+(frame stack of the stream to act next), `.reward` (reward of the decision),
+`.done`, `.first` and `.frames` (env steps since reset). This is
+`mjx_envs.wrappers.SchemeEnv`'s state; `experiments.run` wires it up.
+
+Readings (docs/training.md): `frames` in the state is the count of env steps
+actually executed, summed over a seed's envs; it is the agents' `step` (the
+noise schedule and the uniform-action phase). The budget, the logs and the
+eval / checkpoint schedule count *nominal* frames, `iteration * num_envs *
+frames_per_decision`, the same for every seed. Updates start once the nominal
+frames reach `warmup_frames` (DrQ-v2's num_seed_frames).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from functools import partial
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from s2p_jax import replay as replay_lib
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvFns:
+    """Single-env pure functions of the env side plus its static facts (train vmaps them)."""
+
+    reset: Callable            # rng -> state
+    step_stream: Callable      # (state, stream (static int), action) -> state
+    auto_reset: Callable       # state -> state (resets only if state.done)
+    success: Callable          # state -> bool: the state is a success
+    action_dims: tuple         # per stream
+    obs_shape: tuple           # one stream's frame stack (S, H, W, 3)
+    frames_per_decision: int   # env steps of one decision (S2P: 2, DrQ-v2 AR 2: 2)
+    decisions_per_episode: int
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Static shape of the compiled loop (changing any field recompiles)."""
+
+    num_envs: int = 64              # per seed
+    num_seeds: int = 1
+    chunk_iters: int = 10           # vector steps per compiled call
+    utd: int = 2                    # updates per collected transition: utd * num_envs per vector step
+    warmup_frames: int = 4000       # nominal frames before the first update (DrQ-v2 num_seed_frames)
+    capacity_per_env: int = 1000    # replay slots per env (see replay.default_capacity_per_env)
+    eval_episodes: int = 10         # eval envs per seed, one episode each
+
+    @property
+    def updates_per_iter(self) -> int:
+        return self.utd * self.num_envs
+
+
+@struct.dataclass
+class SeedState:
+    """Everything one seed owns; every leaf has the seed axis in front when batched."""
+
+    agent: Any
+    replay: replay_lib.ReplayState
+    env: Any                 # env states, leading num_envs axis
+    rng: jax.Array
+    frames: jax.Array        # () int32, env steps executed (the agents' `step`)
+    ep_return: jax.Array     # (num_envs,) running return of each env's episode
+
+
+@struct.dataclass
+class TrainState:
+    seeds: SeedState         # leading seed axis
+    iteration: jax.Array     # () int32, vector steps done (same for all seeds)
+
+
+def warmup_iters(env: EnvFns, spec, config: TrainConfig) -> int:
+    """Vector steps before updates start; at least enough decisions for an n-step window."""
+    per_iter = config.num_envs * env.frames_per_decision
+    return max(math.ceil(config.warmup_frames / per_iter), spec.config.nstep + 2)
+
+
+def _where(mask, a, b):
+    """Per-env select over pytrees whose leaves have a leading env axis."""
+    return jax.tree.map(lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y), a, b)
+
+
+def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
+    """Build the pure functions of one training setup.
+
+    agent: a module with init(rng, spec), act(state, obs, stream, rng, step,
+    explore) and update_many(state, replay, rng, step, num_updates).
+    shardings: optional pytree of `jax.sharding.Sharding` matching TrainState
+    (see `state_shardings`); the chunk pins its output to it.
+    Returns (init, run_chunk, evaluate).
+    """
+    n, f = config.num_envs, len(env.action_dims)
+    if tuple(spec.action_dims) != tuple(env.action_dims):
+        raise ValueError(f"agent action dims {spec.action_dims} != env's {env.action_dims}")
+    n_warm = warmup_iters(env, spec, config)
+    v_reset = jax.vmap(env.reset)
+    v_auto_reset = jax.vmap(env.auto_reset)
+    v_success = jax.vmap(env.success)
+    v_step = [jax.vmap(partial(env.step_stream, stream=s)) for s in range(f)]
+
+    def _step(s, state, action):
+        return v_step[s](state, action=action)
+
+    # ---------------------------------------------------------------- init
+
+    def init_seed(key) -> SeedState:
+        k_agent, k_env, k_run = jax.random.split(key, 3)
+        agent_state = agent.init(k_agent, spec)
+        env_state = v_reset(jax.random.split(k_env, n))
+        rb = replay_lib.init(spec.replay_config(n, config.capacity_per_env))
+        return SeedState(agent=agent_state, replay=rb, env=env_state, rng=k_run,
+                         frames=jnp.zeros((), jnp.int32), ep_return=jnp.zeros((n,), jnp.float32))
+
+    def init(keys) -> TrainState:
+        """keys: (num_seeds, 2) uint32 PRNG keys, one per seed."""
+        return TrainState(seeds=jax.vmap(init_seed)(keys), iteration=jnp.zeros((), jnp.int32))
+
+    # ---------------------------------------------------------------- collect
+
+    def collect(s: SeedState):
+        """One decision of every env of one seed, written as one replay slot per env."""
+        rng, k_act, k_upd = jax.random.split(s.rng, 3)
+        start = s.env
+        last = start.done                     # already done: store the terminal obs, then reset
+        e, newest, actions = start, [], []
+        for stream, key in enumerate(jax.random.split(k_act, f)):
+            newest.append(e.obs[:, -1])
+            a = agent.act(s.agent, e.obs, stream, key, s.frames, True)
+            actions.append(a)
+            e = _step(stream, e, a)
+        action = jnp.concatenate(actions, -1)
+        ended = e.done & ~last
+        success = ended & v_success(e)
+        frames_new = jnp.stack(newest, 1)                                    # (N, F, H, W, 3)
+        frames_term = jnp.repeat(start.obs[:, -1:], f, axis=1)
+        slot = dict(
+            frames=_where(last, frames_term, frames_new),
+            action=jnp.where(last[:, None], 0.0, action),
+            reward=jnp.where(last, 0.0, e.reward),
+            discount=jnp.where(success, 0.0, 1.0),
+            first=start.first & ~last, last=last)
+        rb = replay_lib.add(s.replay, **slot)
+        new_env = _where(last, v_auto_reset(start), e)
+        ret = s.ep_return + slot["reward"]
+        steps = jnp.sum(jnp.where(last, 0, e.frames - start.frames))
+        stats = dict(ep_return_sum=jnp.sum(jnp.where(ended, ret, 0.0)),
+                     episodes=jnp.sum(ended), successes=jnp.sum(success),
+                     reward_sum=jnp.sum(slot["reward"]), active=jnp.sum(~last))
+        s = s.replace(replay=rb, env=new_env, rng=rng, frames=s.frames + steps,
+                      ep_return=jnp.where(ended, 0.0, ret))
+        return s, k_upd, stats
+
+    def update_seed(s: SeedState, key):
+        a, m = agent.update_many(s.agent, s.replay, key, s.frames, config.updates_per_iter)
+        return s.replace(agent=a), m
+
+    def iteration(ts: TrainState, _):
+        seeds, k_upd, stats = jax.vmap(collect)(ts.seeds)
+        it = ts.iteration + 1
+        m_shape = jax.eval_shape(lambda x, k: jax.vmap(update_seed)(x, k)[1], seeds, k_upd)
+        zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), m_shape)
+        seeds, m = jax.lax.cond(it >= n_warm, lambda x: jax.vmap(update_seed)(x, k_upd),
+                                lambda x: (x, zeros), seeds)
+        stats["updated"] = jnp.broadcast_to(it >= n_warm, stats["episodes"].shape)
+        return TrainState(seeds=seeds, iteration=it), (stats, m)
+
+    def summarize(stats, m):
+        """Per-seed chunk metrics from per-iteration outputs (iteration axis first)."""
+        eps = stats["episodes"].sum(0)
+        upd = stats["updated"].sum(0)
+        out = {"train_return": stats["ep_return_sum"].sum(0) / jnp.maximum(eps, 1),
+               "train_success": stats["successes"].sum(0) / jnp.maximum(eps, 1),
+               "train_episodes": eps,
+               "train_reward": stats["reward_sum"].sum(0) / jnp.maximum(stats["active"].sum(0), 1),
+               "updates": upd * config.updates_per_iter}
+        w = stats["updated"].astype(jnp.float32)
+        for k, v in m.items():
+            out[k] = (v * w).sum(0) / jnp.maximum(w.sum(0), 1.0)
+        return out
+
+    def _run_chunk(ts: TrainState):
+        ts, (stats, m) = jax.lax.scan(iteration, ts, None, length=config.chunk_iters)
+        if shardings is not None:
+            ts = jax.lax.with_sharding_constraint(ts, shardings)
+        metrics = summarize(stats, m)
+        metrics["env_frames"] = ts.seeds.frames
+        return ts, metrics
+
+    run_chunk = jax.jit(_run_chunk, donate_argnums=0)
+
+    # ---------------------------------------------------------------- evaluate
+
+    def eval_seed(agent_state, key):
+        """Deterministic policy, one full episode per eval env; video of env 0."""
+        e = v_reset(jax.random.split(key, config.eval_episodes))
+        z = jnp.zeros((config.eval_episodes,))
+
+        def decision(carry, _):
+            e, ret, succ = carry
+            alive = ~e.done
+            shots = []
+            for stream in range(f):
+                a = agent.act(agent_state, e.obs, stream, key, jnp.int32(2**30), False)
+                e = _step(stream, e, a)
+                shots.append(e.obs[0, -1])
+            ret = ret + jnp.where(alive, e.reward, 0.0)
+            succ = succ | (alive & e.done & v_success(e))
+            return (e, ret, succ), jnp.stack(shots)
+
+        first = e.obs[0, -1]
+        (e, ret, succ), shots = jax.lax.scan(decision, (e, z, z.astype(bool)), None,
+                                             length=env.decisions_per_episode)
+        video = jnp.concatenate([first[None], shots.reshape((-1, *first.shape))])
+        return {"eval_success": succ.mean(), "eval_return": ret.mean()}, video
+
+    @jax.jit
+    def evaluate(agent_state, keys):
+        """agent_state and keys with a leading seed axis -> (metrics per seed, videos)."""
+        return jax.vmap(eval_seed)(agent_state, keys)
+
+    return init, run_chunk, evaluate
+
+
+def state_shardings(abstract: TrainState, mesh, axis: str = "d"):
+    """Shard seeds across `mesh` devices if they divide, else envs; replicate the rest.
+
+    Seed-axis sharding needs no communication (seeds are independent); env-axis
+    sharding splits the env states and the replay rings (leaves whose axis 1
+    is num_envs), the agent stays replicated and XLA adds the collectives.
+    """
+    from jax.sharding import NamedSharding, PartitionSpec as P
+    ndev = mesh.devices.size
+    num_seeds = abstract.seeds.frames.shape[0]
+    num_envs = abstract.seeds.ep_return.shape[1]
+    rep = NamedSharding(mesh, P())
+
+    if num_seeds % ndev == 0:
+        seeds = jax.tree.map(lambda x: NamedSharding(mesh, P(axis)), abstract.seeds)
+    elif num_envs % ndev == 0:
+        def env_axis(x):
+            if x.ndim >= 2 and x.shape[1] == num_envs:
+                return NamedSharding(mesh, P(None, axis))
+            return rep
+        seeds = abstract.seeds.replace(
+            agent=jax.tree.map(lambda x: rep, abstract.seeds.agent),
+            replay=jax.tree.map(env_axis, abstract.seeds.replay),
+            env=jax.tree.map(env_axis, abstract.seeds.env),
+            rng=rep, frames=rep, ep_return=env_axis(abstract.seeds.ep_return))
+    else:
+        raise ValueError(f"neither num_seeds={num_seeds} nor num_envs={num_envs} "
+                         f"is a multiple of the {ndev} devices")
+    return TrainState(seeds=seeds, iteration=rep)
+
+
+def seed_keys(seed: int, num_seeds: int) -> jax.Array:
+    """(num_seeds, 2) raw uint32 keys for seeds seed, seed+1, ... (raw keys: orbax-friendly)."""
+    return jnp.stack([jax.random.PRNGKey(seed + i) for i in range(num_seeds)])
+
+
+def eval_keys(seed: int, num_seeds: int, index: int) -> jax.Array:
+    """Keys of the `index`-th evaluation: a pure function of (seed, index), so resume repeats them."""
+    return jnp.stack([jax.random.fold_in(jax.random.PRNGKey(seed + i), 1_000_003 + index)
+                      for i in range(num_seeds)])
