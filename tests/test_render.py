@@ -1,7 +1,7 @@
 """Tests of the pure-JAX renderer (CPU, small images)."""
 import os
 
-os.environ.setdefault("MUJOCO_GL", "osmesa")
+from mjx_envs import _xla_flags; _xla_flags.set_mujoco_gl_default()  # noqa: E402,E702
 
 import mjx_envs  # noqa: E402,F401  (XLA flags before jax)
 
