@@ -39,3 +39,35 @@ def clearance(value: float) -> float:
     except ValueError as e:
         raise UsageError(str(e)) from None
     return value
+
+
+def nonnegative_int(flag: str, value) -> int:
+    if not isinstance(value, int) or value < 0:
+        raise UsageError(f"--{flag}={value!r} must be a non-negative integer")
+    return value
+
+
+def int_range(flag: str, value, low: int, high: int) -> int:
+    if not isinstance(value, int) or not (low <= value <= high):
+        raise UsageError(f"--{flag}={value!r} must be an integer in [{low}, {high}]")
+    return value
+
+
+def choice(flag: str, value, allowed) -> str:
+    if value not in allowed:
+        raise UsageError(f"--{flag}={value!r}; allowed: {', '.join(allowed)}")
+    return value
+
+
+def method(name: str, methods, planned=()) -> str:
+    if name in planned:
+        raise UsageError(f"--method={name!r} is not implemented yet; allowed: {', '.join(methods)}")
+    if name not in methods:
+        raise UsageError(f"unknown method {name!r}; allowed: {', '.join(methods)}")
+    return name
+
+
+def preset(name: str, presets) -> str:
+    if name not in presets:
+        raise UsageError(f"unknown preset {name!r}; allowed: {', '.join(presets)}")
+    return name

@@ -4,12 +4,19 @@ Layout: `<run_dir>/checkpoints/<step>/{state,meta}` (orbax CheckpointManager,
 step = chunks done). Saves are synchronous: the next chunk donates the state's
 buffers, so the write must be finished before it runs. The replay buffer is in
 the state, so a checkpoint is about the replay's size (replay.buffer_bytes).
+
+The state is stored as a flat dict {leaf path: array} of its non-empty
+leaves: orbax refuses zero-size arrays (mjx.Data has several) and a flat dict
+keeps custom pytree nodes out of the file format. Restore rebuilds the tree
+from an abstract state (`jax.eval_shape(init, ...)`), so no init compile.
 """
 from __future__ import annotations
 
 import os
+import re
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 
@@ -35,7 +42,7 @@ class Checkpointer:
 
     def save(self, step: int, state, meta: dict) -> None:
         """Write and wait; an existing step is overwritten only by the same step number."""
-        self._mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+        self._mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_flat(state)),
                                                        meta=ocp.args.JsonSave(meta)), force=True)
         self._mngr.wait_until_finished()
 
@@ -44,18 +51,49 @@ class Checkpointer:
         step = self.latest_step() if step is None else step
         if step is None:
             raise CheckpointError(f"no checkpoint in {self.directory}")
-        target = jax.tree.map(_abstract, abstract_state)
+        target = _flat(jax.tree.map(_abstract, abstract_state))
         try:
             out = self._mngr.restore(step, args=ocp.args.Composite(
                 state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()))
+            state = _unflat(abstract_state, out["state"])
         except Exception as e:  # orbax raises many types for truncated / mismatched files
             msg = str(e).splitlines()[0] if str(e) else type(e).__name__
             raise CheckpointError(f"checkpoint {step} in {self.directory} is unreadable "
                                   f"({type(e).__name__}: {msg[:200]})") from None
-        return out["state"], dict(out["meta"])
+        return state, dict(out["meta"])
 
     def close(self) -> None:
         self._mngr.close()
+
+
+def _key(path) -> str:
+    return re.sub(r"[^0-9A-Za-z]+", "_", jax.tree_util.keystr(path)).strip("_")
+
+
+def _flat(tree) -> dict:
+    """{sanitised leaf path: leaf} of the non-empty leaves."""
+    out = {}
+    for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        if int(np.prod(x.shape)) > 0:
+            k = _key(path)
+            if k in out:
+                raise ValueError(f"two leaves map to checkpoint key {k!r}")
+            out[k] = x
+    return out
+
+
+def _unflat(abstract, flat: dict):
+    """The tree of `abstract` with restored leaves; zero-size leaves made fresh."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(abstract)
+    vals = []
+    for path, a in leaves:
+        if int(np.prod(a.shape)) > 0:
+            vals.append(flat[_key(path)])
+        else:
+            z = np.zeros(a.shape, a.dtype)
+            sh = getattr(a, "sharding", None)
+            vals.append(jax.device_put(z, sh) if sh is not None else jax.numpy.asarray(z))
+    return jax.tree_util.tree_unflatten(treedef, vals)
 
 
 def _abstract(x):

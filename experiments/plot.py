@@ -1,0 +1,116 @@
+"""Success rate vs frames, mean +- std over seeds, one panel per task (the paper's Fig. rr_2).
+
+    python -m experiments.plot RUN_DIR [RUN_DIR ...] --out=curves.png
+
+Each RUN_DIR is an experiments.run directory (config.json + metrics.jsonl);
+runs of the same task and method (e.g. separate seed runs) are pooled. The
+gray dashed line marks mid-training, where the paper quotes its gaps.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import math
+import os
+
+import numpy as np
+
+LABELS = {"s2p_drqv2": "S2P-DrQ-v2", "drqv2": "DrQ-v2", "s2p_sac": "S2P-SAC", "maple": "MAPLE",
+          "svea": "S2P-SVEA"}
+COLORS = {"s2p_drqv2": "tab:red", "drqv2": "tab:blue", "s2p_sac": "tab:green", "maple": "tab:orange",
+          "svea": "tab:purple"}
+
+
+def load_run(run_dir: str):
+    """(config['run'], {seed: (frames, success)}) from the eval lines of one run."""
+    with open(os.path.join(run_dir, "config.json")) as fh:
+        cfg = json.load(fh)["run"]
+    curves = collections.defaultdict(dict)
+    with open(os.path.join(run_dir, "metrics.jsonl")) as fh:
+        for line in fh:
+            x = json.loads(line)
+            if x.get("eval_success") is not None:
+                curves[x["seed"]][x["frames"]] = x["eval_success"]
+    return cfg, {s: (np.array(sorted(c)), np.array([c[k] for k in sorted(c)])) for s, c in curves.items()}
+
+
+def method_label(cfg: dict) -> str:
+    label = LABELS.get(cfg["method"], cfg["method"])
+    if cfg.get("action_repeat"):
+        label += f" (AR={cfg['action_repeat']})"
+    return label
+
+
+def aggregate(curves: dict):
+    """Mean and std over seeds on the frames every seed has (interpolated if they differ)."""
+    grid = sorted(set.intersection(*(set(f.tolist()) for f, _ in curves.values())))
+    if not grid:
+        grid = sorted(set().union(*(f.tolist() for f, _ in curves.values())))
+    grid = np.asarray(grid, float)
+    ys = np.stack([np.interp(grid, f, y) for f, y in curves.values()])
+    return grid, ys.mean(0), ys.std(0), len(curves)
+
+
+def plot(run_dirs, out: str, title: str | None = None) -> str:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = collections.defaultdict(dict)             # task -> label -> {seed: curve}
+    methods = {}
+    for d in run_dirs:
+        cfg, curves = load_run(d)
+        task = cfg["task"] + (" (force)" if cfg.get("force_penalty") else "")
+        label = method_label(cfg)
+        methods[label] = cfg["method"]
+        groups[task].setdefault(label, {}).update(curves)
+    tasks = sorted(groups)
+    cols = min(5, len(tasks))
+    rows = math.ceil(len(tasks) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.6 * rows), squeeze=False)
+    for ax, task in zip(axes.flat, tasks):
+        fmax = 0.0
+        for label, curves in sorted(groups[task].items()):
+            if not curves:
+                continue
+            x, mean, std, n = aggregate(curves)
+            c = COLORS.get(methods[label])
+            ax.plot(x / 1e3, 100 * mean, color=c, label=f"{label} (n={n})", lw=1.6)
+            ax.fill_between(x / 1e3, 100 * np.clip(mean - std, 0, 1), 100 * np.clip(mean + std, 0, 1),
+                            color=c, alpha=0.2, lw=0)
+            fmax = max(fmax, x.max())
+        if fmax:
+            ax.axvline(fmax / 2e3, color="gray", ls="--", lw=1)
+        ax.set_title(task.replace("_", "-"))
+        ax.set_ylim(-2, 102)
+        ax.set_xlabel("frames (x1e3)")
+        ax.grid(alpha=0.3)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("success rate (%)")
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=max(1, len(labels)), frameon=False)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.08 if rows == 1 else 0.04, 1, 1))
+    fig.savefig(out, dpi=130)
+    plt.close(fig)
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m experiments.plot", description=__doc__.split("\n")[0])
+    p.add_argument("run_dirs", nargs="+", help="experiments.run directories")
+    p.add_argument("--out", default="success_curves.png", help="output image [default: success_curves.png]")
+    p.add_argument("--title", default=None, help="figure title")
+    args = p.parse_args(argv)
+    for d in args.run_dirs:
+        if not os.path.isfile(os.path.join(d, "metrics.jsonl")):
+            raise SystemExit(f"error: {d} is not a run directory (no metrics.jsonl)")
+    print(plot(args.run_dirs, args.out, args.title))
+
+
+if __name__ == "__main__":
+    main()

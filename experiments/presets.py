@@ -1,0 +1,56 @@
+"""Named run configs: the paper's experiments and a CPU smoke test.
+
+A preset is a dict of RunConfig overrides (experiments.run) plus, for the
+paper's figures, the (task, method) grid it covers: one `experiments.run`
+call trains one task and method for `num_seeds` seeds; `commands(name)` lists
+the calls a figure needs.
+"""
+from __future__ import annotations
+
+TASKS = ("square", "rectangle", "horizontal", "vertical", "triangle", "trapezoid",
+         "rhombus", "x_shape", "v_shape", "rj45")
+
+# The paper's appendix table (plus DrQ-v2 defaults where it is silent).
+DEFAULT = dict(frames=60_000, num_envs=64, num_seeds=1, utd=2, batch_size=256, image_size=96,
+               force_penalty=False, action_repeat=None, eval_every=2_500, eval_episodes=10,
+               checkpoint_every=10_000, log_every=2_560, warmup_frames=4_000,
+               num_expl_frames=4_000, max_episode_steps=200, channels=(32, 64, 128, 256),
+               feature_dim=64, hidden_dims=(1024, 1024), conv_impl="xla", videos=4)
+
+PRESETS: dict[str, dict] = {
+    # The paper's full config (SPEC.md s5), one seed.
+    "default": {},
+    # Finishes on a 2-core CPU in a few minutes (mostly MJX compile time): tiny
+    # images and networks, 2 envs, short episodes, a few thousand frames.
+    "smoke": dict(frames=1_200, num_envs=2, utd=1, batch_size=16, image_size=24, eval_every=600,
+                  eval_episodes=2, checkpoint_every=600, log_every=200, warmup_frames=200,
+                  num_expl_frames=200, max_episode_steps=40, channels=(8, 16), feature_dim=16,
+                  hidden_dims=(32,), conv_impl="im2col", videos=2),
+    # Fig. rr_2: ten tasks, S2P-DrQ-v2 vs DrQ-v2, 5 seeds, no force penalty.
+    "fig_benchmark": dict(num_seeds=5),
+    # Fig. rr_force: force-penalised X / V; DrQ-v2 runs its planned AR-1 sequence.
+    "fig_force": dict(num_seeds=5, force_penalty=True),
+    # Action-repeat ablation: S2P with AR 2 (4 env steps a decision) on force-penalised X / V.
+    "ablation_ar": dict(num_seeds=5, force_penalty=True, action_repeat=2),
+}
+
+# (tasks, methods) each figure covers.
+GRIDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "fig_benchmark": (TASKS, ("s2p_drqv2", "drqv2")),
+    "fig_force": (("x_shape", "v_shape"), ("s2p_drqv2", "drqv2")),
+    "ablation_ar": (("x_shape", "v_shape"), ("s2p_drqv2",)),
+}
+
+
+def resolve(name: str) -> dict:
+    """DEFAULT overridden by the preset's fields."""
+    if name not in PRESETS:
+        raise KeyError(name)
+    return {**DEFAULT, **PRESETS[name]}
+
+
+def commands(name: str, logdir: str = "runs") -> list[str]:
+    """The experiments.run calls that make up a preset's figure (one per task and method)."""
+    tasks, methods = GRIDS.get(name, (("trapezoid",), ("s2p_drqv2",)))
+    return [f"python -m experiments.run --preset={name} --task={t} --method={m} "
+            f"--logdir={logdir}/{name}/{t}/{m}" for t in tasks for m in methods]

@@ -1,0 +1,521 @@
+"""Train one task and method, several seeds in one program: `python -m experiments.run --help`.
+
+Everything is validated before anything compiles. Outputs in --logdir:
+config.json (the resolved config), metrics.jsonl (one line per seed per
+chunk), videos/*.gif (wrist camera, eval episodes), checkpoints/ (orbax),
+tb/ (TensorBoard, only if tensorboardX or torch's writer imports).
+See docs/training.md.
+"""
+from __future__ import annotations
+
+import mjx_envs  # noqa: F401  (XLA flags before jax)
+
+import argparse
+import dataclasses
+import importlib
+import json
+import math
+import os
+import signal
+import sys
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+from experiments import presets, validate
+from s2p_jax import checkpoint as ckpt_lib
+from s2p_jax import replay as replay_lib
+from s2p_jax import train
+
+
+# ------------------------------------------------------------------ methods
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """How a method maps onto an agent module and a primitive scheme."""
+
+    agent: str            # module with init / act / update_many / make_spec
+    scheme: str           # mjx_envs.wrappers scheme, unconstrained tasks
+    force_scheme: str     # scheme under the force penalty (SPEC.md s3, s6)
+
+    def make_spec(self, obs_shape, action_dims, agent_config):
+        from s2p_jax.agents.common import AgentSpec
+        return AgentSpec(obs_shape=tuple(obs_shape), action_dims=tuple(action_dims), config=agent_config)
+
+
+METHODS = {
+    "s2p_drqv2": Method("s2p_jax.agents.s2p_drqv2", "s2p", "s2p_force"),
+    "drqv2": Method("s2p_jax.agents.drqv2", "drqv2", "drqv2_planned"),
+}
+PLANNED_METHODS = ("s2p_sac", "maple", "svea")   # SPEC.md s6; add a Method entry when their agent lands
+
+
+# ------------------------------------------------------------------ config
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    preset: str
+    task: str = "trapezoid"
+    method: str = "s2p_drqv2"
+    seed: int = 0
+    num_seeds: int = 1
+    num_envs: int = 64
+    frames: int = 60_000
+    utd: int = 2
+    batch_size: int = 256
+    force_penalty: bool = False
+    action_repeat: int | None = None
+    eval_every: int = 2_500
+    eval_episodes: int = 10
+    checkpoint_every: int = 10_000
+    log_every: int = 2_560
+    warmup_frames: int = 4_000
+    num_expl_frames: int = 4_000
+    max_episode_steps: int = 200
+    image_size: int = 96
+    channels: tuple = (32, 64, 128, 256)
+    feature_dim: int = 64
+    hidden_dims: tuple = (1024, 1024)
+    conv_impl: str = "xla"
+    videos: int = 4
+    logdir: str = ""
+
+    def static_key(self) -> tuple:
+        """Fields that shape the compiled program (seed, schedule and paths do not)."""
+        skip = {"seed", "eval_every", "checkpoint_every", "videos", "logdir", "preset"}
+        return tuple((f.name, getattr(self, f.name)) for f in dataclasses.fields(self) if f.name not in skip)
+
+
+# flag -> (type, help); defaults come from the preset (printed in --help)
+FLAGS: dict[str, tuple[Any, str]] = {
+    "task": (str, f"peg/hole task; one of {', '.join(presets.TASKS)}"),
+    "method": (str, f"one of {', '.join(METHODS)} (planned: {', '.join(PLANNED_METHODS)})"),
+    "num_envs": (int, "parallel training envs per seed"),
+    "frames": (int, "training budget in env frames per seed (rounded up to whole chunks)"),
+    "seed": (int, "first seed; seeds are seed, seed+1, ..."),
+    "num_seeds": (int, "seeds trained in one compiled program (vmapped, sharded over devices)"),
+    "utd": (int, "updates per collected transition (utd * num_envs per vector step)"),
+    "batch_size": (int, "replay batch per update"),
+    "force_penalty": (bool, "force-penalised reward; S2P uses (x, y, 0, r)+(z), DrQ-v2 the planned AR-1 sequence"),
+    "action_repeat": (int, "action repeat per primitive (default: 1 for S2P, 2 for DrQ-v2, 1 planned)"),
+    "eval_every": (int, "env frames between evaluations (also one at 0 and at the end)"),
+    "eval_episodes": (int, "deterministic eval episodes per seed (parallel eval envs)"),
+    "checkpoint_every": (int, "env frames between checkpoints (also at the end and on SIGINT/SIGTERM)"),
+    "log_every": (int, "env frames per compiled chunk = per metrics line"),
+    "warmup_frames": (int, "frames before the first update (DrQ-v2 num_seed_frames)"),
+    "num_expl_frames": (int, "frames of uniform random actions at the start"),
+    "max_episode_steps": (int, "env steps per episode"),
+    "image_size": (int, "wrist-camera image side in pixels"),
+    "feature_dim": (int, "actor/critic trunk width"),
+    "conv_impl": (str, "encoder conv: xla (GPU) or im2col (fast in lax.scan on CPU)"),
+    "videos": (int, "eval points that write a wrist-camera GIF"),
+}
+
+
+def _bool(v: str) -> bool:
+    if v.lower() in ("1", "true", "yes", "on"):
+        return True
+    if v.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"{v!r} is not a boolean (true/false)")
+
+
+def _parser() -> argparse.ArgumentParser:
+    gpu, smoke = presets.resolve("default"), presets.resolve("smoke")
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.run",
+        description="Train S2P-DrQ-v2 / DrQ-v2 on an MJX peg-in-hole task. Without --preset: the "
+                    "paper's config ('default') on GPU, the 'smoke' config on CPU.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="presets: " + ", ".join(presets.PRESETS) + "\n"
+               "'smoke' overrides: " + ", ".join(f"{k}={v}" for k, v in presets.PRESETS["smoke"].items()))
+    p.add_argument("--preset", default=None,
+                   help=f"named config ({', '.join(presets.PRESETS)}); default: 'default' on GPU, 'smoke' on CPU")
+    for name, (typ, text) in FLAGS.items():
+        d = gpu.get(name, RunConfig.__dataclass_fields__[name].default)
+        ds = smoke.get(name, d)
+        default = f"{d}" if d == ds else f"{d} (smoke: {ds})"
+        kw = dict(type=_bool, nargs="?", const=True) if typ is bool else dict(type=typ)
+        p.add_argument(f"--{name}", default=None, help=f"{text} [default: {default}]", **kw)
+    p.add_argument("--logdir", default=None,
+                   help="run directory [default: runs/<preset>_<task>_<method>_s<seed>]")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --logdir from its latest checkpoint (its config.json rules)")
+    p.add_argument("--stop_after_chunks", type=int, default=None,
+                   help="checkpoint and stop after this many chunks of this invocation (tests)")
+    p.add_argument("--no_progress", action="store_true", help="no tqdm progress bar")
+    return p
+
+
+def resolve(argv) -> tuple[RunConfig, argparse.Namespace]:
+    """Parse and validate flags into a RunConfig; raises UsageError (one line) on bad input."""
+    args = _parser().parse_args(argv)
+    explicit = {k: v for k, v in vars(args).items() if k in FLAGS and v is not None}
+    if args.resume:
+        if not args.logdir:
+            raise validate.UsageError("--resume needs --logdir=RUN_DIR")
+        saved = _load_config(args.logdir)
+        for k, v in explicit.items():
+            if _jsonable(saved.get(k)) != _jsonable(v):
+                raise validate.UsageError(f"--{k}={v!r} differs from the run's {saved.get(k)!r} "
+                                          f"({args.logdir}/config.json); drop it to resume")
+        fields = {f.name for f in dataclasses.fields(RunConfig)}
+        cfg = RunConfig(**{k: (tuple(v) if isinstance(v, list) else v)
+                           for k, v in saved.items() if k in fields})
+        cfg = dataclasses.replace(cfg, logdir=args.logdir)
+        _validate(cfg)
+        return cfg, args
+    preset = args.preset
+    if preset is None:
+        preset = "default" if jax.default_backend() in ("gpu", "cuda", "rocm", "tpu") else "smoke"
+    validate.preset(preset, presets.PRESETS)
+    values = {**presets.resolve(preset), **explicit}
+    fields = {f.name for f in dataclasses.fields(RunConfig)}
+    cfg = RunConfig(preset=preset, **{k: v for k, v in values.items() if k in fields})
+    logdir = args.logdir or os.path.join("runs", f"{preset}_{cfg.task}_{cfg.method}_s{cfg.seed}")
+    cfg = dataclasses.replace(cfg, logdir=logdir)
+    _validate(cfg)
+    if os.path.isdir(logdir) and os.listdir(logdir):
+        raise validate.UsageError(f"--logdir={logdir} exists and is not empty; pass --resume to continue "
+                                  f"it or choose another --logdir")
+    return cfg, args
+
+
+def _jsonable(v):
+    return json.loads(json.dumps(v))
+
+
+def _load_config(logdir: str) -> dict:
+    path = os.path.join(logdir, "config.json")
+    if not os.path.isfile(path):
+        raise validate.UsageError(f"--resume: no run in {logdir} (missing config.json)")
+    try:
+        with open(path) as fh:
+            return json.load(fh)["run"]
+    except (ValueError, KeyError) as e:
+        raise validate.UsageError(f"--resume: {path} is unreadable ({e})") from None
+
+
+def _validate(cfg: RunConfig) -> None:
+    validate.task(cfg.task)
+    validate.method(cfg.method, METHODS, PLANNED_METHODS)
+    ndev = len(jax.devices())
+    for name in ("frames", "num_seeds", "utd", "batch_size", "eval_every", "eval_episodes",
+                 "checkpoint_every", "log_every", "max_episode_steps", "feature_dim"):
+        validate.positive_int(name, getattr(cfg, name))
+    for name in ("warmup_frames", "num_expl_frames", "videos"):
+        validate.nonnegative_int(name, getattr(cfg, name))
+    validate.num_envs(cfg.num_envs, 1 if ndev == 1 or cfg.num_seeds % ndev == 0 else ndev)
+    validate.choice("conv_impl", cfg.conv_impl, ("xla", "im2col"))
+    validate.int_range("image_size", cfg.image_size, 8, 512)
+    if cfg.action_repeat is not None:
+        validate.positive_int("action_repeat", cfg.action_repeat)
+    scheme = _scheme(cfg)
+    if cfg.max_episode_steps % scheme.env_steps_per_decision:
+        raise validate.UsageError(f"--max_episode_steps={cfg.max_episode_steps} is not a multiple of the "
+                                  f"{scheme.env_steps_per_decision} env steps of a {scheme.name} decision")
+    # replay memory, per device
+    spec = _spec(cfg, scheme)
+    share = max(1, cfg.num_envs * cfg.num_seeds // ndev)
+    try:
+        replay_lib.check_fits(spec.replay_config(share, _capacity(cfg, scheme)))
+    except MemoryError as e:
+        raise validate.UsageError(str(e)) from None
+
+
+# ------------------------------------------------------------------ build
+
+def _scheme(cfg: RunConfig):
+    from mjx_envs import wrappers
+    m = METHODS[cfg.method]
+    return wrappers.make_scheme(m.force_scheme if cfg.force_penalty else m.scheme,
+                                action_repeat=cfg.action_repeat)
+
+
+def _agent_config(cfg: RunConfig):
+    from s2p_jax.agents.common import DrQV2Config
+    return DrQV2Config(batch_size=cfg.batch_size, utd=cfg.utd, channels=tuple(cfg.channels),
+                       feature_dim=cfg.feature_dim, hidden_dims=tuple(cfg.hidden_dims),
+                       conv_impl=cfg.conv_impl, num_expl_frames=cfg.num_expl_frames)
+
+
+def _spec(cfg: RunConfig, scheme):
+    obs_shape = (scheme.frame_stack, cfg.image_size, cfg.image_size, 3)
+    return METHODS[cfg.method].make_spec(obs_shape, scheme.action_dims, _agent_config(cfg))
+
+
+def chunk_iters(cfg: RunConfig, frames_per_decision: int) -> int:
+    return max(1, cfg.log_every // (cfg.num_envs * frames_per_decision))
+
+
+def total_chunks(cfg: RunConfig, frames_per_decision: int) -> int:
+    per_chunk = chunk_iters(cfg, frames_per_decision) * cfg.num_envs * frames_per_decision
+    return math.ceil(cfg.frames / per_chunk)
+
+
+def _capacity(cfg: RunConfig, scheme) -> int:
+    fpd = scheme.env_steps_per_decision
+    frames = total_chunks(cfg, fpd) * chunk_iters(cfg, fpd) * cfg.num_envs * fpd
+    return replay_lib.default_capacity_per_env(frames, fpd, cfg.num_envs,
+                                               cfg.max_episode_steps // fpd)
+
+
+@dataclasses.dataclass
+class Built:
+    env: Any                  # SchemeEnv
+    env_fns: train.EnvFns
+    spec: Any
+    train_config: train.TrainConfig
+    init: Any
+    run_chunk: Any
+    evaluate: Any
+    shardings: Any
+    frames_per_chunk: int
+
+
+_BUILT: dict[tuple, Built] = {}
+
+
+def build(cfg: RunConfig) -> Built:
+    """Env, agent and the compiled functions; memoised on the static config (tests reuse compiles)."""
+    key = cfg.static_key()
+    if key in _BUILT:
+        return _BUILT[key]
+    from mjx_envs import env as env_lib, wrappers
+    scheme = _scheme(cfg)
+    env = env_lib.PegInHole(env_lib.EnvConfig(
+        task=cfg.task, observation="pixels", image_size=cfg.image_size,
+        max_episode_steps=cfg.max_episode_steps,
+        reward=env_lib.RewardConfig(force_penalty=cfg.force_penalty)))
+    senv = wrappers.SchemeEnv(env, scheme)
+    fns = train.EnvFns(
+        reset=senv.reset, step_stream=lambda st, stream, action: senv.step_stream(st, stream, action),
+        auto_reset=senv.auto_reset, success=lambda st: st.env.metrics["success"],
+        action_dims=scheme.action_dims, obs_shape=(scheme.frame_stack, cfg.image_size, cfg.image_size, 3),
+        frames_per_decision=scheme.env_steps_per_decision,
+        decisions_per_episode=senv.decisions_per_episode)
+    spec = _spec(cfg, scheme)
+    fpd = scheme.env_steps_per_decision
+    tcfg = train.TrainConfig(num_envs=cfg.num_envs, num_seeds=cfg.num_seeds,
+                             chunk_iters=chunk_iters(cfg, fpd), utd=cfg.utd,
+                             warmup_frames=cfg.warmup_frames, capacity_per_env=_capacity(cfg, scheme),
+                             eval_episodes=cfg.eval_episodes)
+    agent = importlib.import_module(METHODS[cfg.method].agent)
+    shardings = None
+    if len(jax.devices()) > 1:
+        mesh = jax.sharding.Mesh(np.array(jax.devices()), ("d",))
+        init0, _, _ = train.make_train(fns, agent, spec, tcfg)
+        shardings = train.state_shardings(jax.eval_shape(init0, train.seed_keys(0, cfg.num_seeds)), mesh)
+    init, run_chunk, evaluate = train.make_train(fns, agent, spec, tcfg, shardings)
+    init = jax.jit(init, out_shardings=shardings) if shardings is not None else jax.jit(init)
+    built = Built(senv, fns, spec, tcfg, init, run_chunk, evaluate, shardings,
+                  tcfg.chunk_iters * cfg.num_envs * fpd)
+    _BUILT[key] = built
+    return built
+
+
+# ------------------------------------------------------------------ outputs
+
+def _due(every: int, frames: int, prev: int) -> bool:
+    return frames // every > prev // every
+
+
+def _scalar(x):
+    x = float(x)
+    return None if not math.isfinite(x) else round(x, 6)
+
+
+def _tb_writer(path: str):
+    """A TensorBoard writer if one imports without new dependencies, else None."""
+    for mod in ("tensorboardX", "torch.utils.tensorboard"):
+        try:
+            return importlib.import_module(mod).SummaryWriter(path)
+        except Exception:
+            continue
+    return None
+
+
+def write_gif(path: str, frames: np.ndarray, scale: int = 1, ms: int = 80) -> None:
+    """uint8 (T, H, W, 3) -> animated GIF (pillow)."""
+    from PIL import Image
+    imgs = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST)
+            for f in np.asarray(frames, np.uint8)]
+    imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=ms, loop=0)
+
+
+def _truncate_lines(path: str, n: int) -> None:
+    if not os.path.exists(path):
+        if n:
+            raise ckpt_lib.CheckpointError(f"{path} is missing but the checkpoint expects {n} lines")
+        return
+    with open(path) as fh:
+        lines = fh.readlines()
+    if len(lines) < n:
+        raise ckpt_lib.CheckpointError(f"{path} has {len(lines)} lines, the checkpoint expects {n}")
+    with open(path, "w") as fh:
+        fh.writelines(lines[:n])
+
+
+# ------------------------------------------------------------------ main
+
+class _Stop:
+    """SIGINT/SIGTERM set a flag; the loop checkpoints after the running chunk and exits."""
+
+    def __init__(self):
+        self.signum = None
+        self._old = {}
+
+    def __enter__(self):
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[sig] = signal.signal(sig, self._handle)
+            except ValueError:   # not the main thread
+                pass
+        return self
+
+    def _handle(self, signum, _frame):
+        self.signum = signum
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def main(argv=None) -> str:
+    """Run (or resume) training; returns the run directory."""
+    try:
+        cfg, args = resolve(sys.argv[1:] if argv is None else list(argv))
+    except validate.UsageError:
+        raise
+    run_dir = cfg.logdir
+    ckpt_dir = os.path.join(run_dir, "checkpoints")
+    metrics_path = os.path.join(run_dir, "metrics.jsonl")
+    b = build(cfg)
+    fpd = b.env_fns.frames_per_decision
+    n_chunks = total_chunks(cfg, fpd)
+    seeds = [cfg.seed + i for i in range(cfg.num_seeds)]
+
+    if args.resume:
+        try:
+            ckpt = ckpt_lib.Checkpointer(ckpt_dir, create=False)
+            abstract = jax.eval_shape(b.init, train.seed_keys(cfg.seed, cfg.num_seeds))
+            if b.shardings is not None:
+                abstract = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
+                                        abstract, b.shardings)
+            state, meta = ckpt.restore(abstract)
+            chunk, n_lines = int(meta["chunk"]), int(meta["metrics_lines"])
+            _truncate_lines(metrics_path, n_lines)
+        except ckpt_lib.CheckpointError as e:
+            raise validate.UsageError(f"--resume: {e}") from None
+    else:
+        os.makedirs(run_dir, exist_ok=True)
+        ckpt = ckpt_lib.Checkpointer(ckpt_dir)
+        state, chunk, n_lines = b.init(train.seed_keys(cfg.seed, cfg.num_seeds)), 0, 0
+    resolved = {"run": dataclasses.asdict(cfg),
+                "derived": {"chunk_iters": b.train_config.chunk_iters, "frames_per_chunk": b.frames_per_chunk,
+                            "total_chunks": n_chunks, "total_frames": n_chunks * b.frames_per_chunk,
+                            "capacity_per_env": b.train_config.capacity_per_env,
+                            "warmup_iters": train.warmup_iters(b.env_fns, b.spec, b.train_config),
+                            "updates_per_iter": b.train_config.updates_per_iter,
+                            "frames_per_decision": fpd, "decisions_per_episode": b.env_fns.decisions_per_episode,
+                            "scheme": b.env.scheme.name, "action_dims": list(b.env_fns.action_dims),
+                            "replay_bytes": replay_lib.buffer_bytes(b.spec.replay_config(
+                                cfg.num_envs, b.train_config.capacity_per_env)) * cfg.num_seeds,
+                            "devices": [str(d) for d in jax.devices()],
+                            "preset_source": "explicit" if args.preset else f"auto ({jax.default_backend()})"},
+                "agent": dataclasses.asdict(b.spec.config)}
+    tb = _tb_writer(os.path.join(run_dir, "tb"))
+    resolved["derived"]["tensorboard"] = "tb/" if tb is not None else "unavailable (no tensorboardX/torch)"
+    if not args.resume:
+        with open(os.path.join(run_dir, "config.json"), "w") as fh:
+            json.dump(resolved, fh, indent=1, default=str)
+
+    latest_eval: dict[str, Any] = {}
+
+    def evaluate(c: int) -> dict:
+        m, video = b.evaluate(state.seeds.agent, train.eval_keys(cfg.seed, cfg.num_seeds, c))
+        m = jax.tree.map(np.asarray, m)
+        frames = c * b.frames_per_chunk
+        vid_every = max(1, cfg.frames // max(cfg.videos - 1, 1))
+        if cfg.videos and (c == 0 or c == n_chunks or _due(vid_every, frames, frames - b.frames_per_chunk)):
+            os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
+            write_gif(os.path.join(run_dir, "videos", f"eval_{frames:08d}_seed{seeds[0]}.gif"),
+                      np.asarray(video[0]), scale=max(1, 96 // cfg.image_size))
+        latest_eval.update(success=float(m["eval_success"].mean()))
+        return m
+
+    def write(lines: list[dict]) -> None:
+        nonlocal n_lines
+        with open(metrics_path, "a") as fh:
+            for line in lines:
+                fh.write(json.dumps(line) + "\n")
+        n_lines += len(lines)
+        if tb is not None:
+            for line in lines:
+                for k, v in line.items():
+                    if isinstance(v, float) and k not in ("seed",):
+                        tb.add_scalar(f"seed{line['seed']}/{k}", v, line["frames"])
+
+    def save(c: int) -> None:
+        ckpt.save(c, state, {"chunk": c, "metrics_lines": n_lines, "frames": c * b.frames_per_chunk})
+
+    if chunk == 0:
+        m = evaluate(0)
+        write([{"frames": 0, "env_frames": 0, "seed": s, "chunk": 0, "train_return": None,
+                "eval_success": _scalar(m["eval_success"][i]), "eval_return": _scalar(m["eval_return"][i]),
+                "fps": None} for i, s in enumerate(seeds)])
+        save(0)
+
+    from tqdm import tqdm
+    bar = tqdm(total=n_chunks * b.frames_per_chunk, initial=chunk * b.frames_per_chunk, unit="frame",
+               disable=args.no_progress, dynamic_ncols=True, desc=f"{cfg.task}/{cfg.method}")
+    done_here = 0
+    with _Stop() as stop:
+        while chunk < n_chunks:
+            t0 = time.time()
+            state, m = b.run_chunk(state)
+            m = jax.tree.map(np.asarray, m)          # waits for the chunk
+            dt = time.time() - t0
+            chunk += 1
+            done_here += 1
+            frames = chunk * b.frames_per_chunk
+            fps = b.frames_per_chunk * cfg.num_seeds / dt
+            ev = evaluate(chunk) if (chunk == n_chunks or _due(cfg.eval_every, frames, frames - b.frames_per_chunk)) else None
+            lines = []
+            for i, s in enumerate(seeds):
+                line = {"frames": frames, "env_frames": int(m["env_frames"][i]), "seed": s, "chunk": chunk,
+                        "train_return": _scalar(m["train_return"][i]) if m["train_episodes"][i] else None,
+                        "train_success": _scalar(m["train_success"][i]) if m["train_episodes"][i] else None,
+                        "train_episodes": int(m["train_episodes"][i]),
+                        "eval_success": _scalar(ev["eval_success"][i]) if ev else None,
+                        "eval_return": _scalar(ev["eval_return"][i]) if ev else None,
+                        "fps": round(fps, 2), "chunk_seconds": round(dt, 3)}
+                for k in ("train_reward", "updates", "critic_loss", "actor_loss", "critic_q",
+                          "critic_target_q", "batch_reward", "stddev"):
+                    if k in m:
+                        line[k] = _scalar(m[k][i])
+                lines.append(line)
+            write(lines)
+            stopping = stop.signum is not None or (args.stop_after_chunks is not None
+                                                   and done_here >= args.stop_after_chunks)
+            if chunk == n_chunks or stopping or _due(cfg.checkpoint_every, frames, frames - b.frames_per_chunk):
+                save(chunk)
+            bar.update(b.frames_per_chunk)
+            bar.set_postfix(fps=f"{fps:.0f}", eval_success=latest_eval.get("success"))
+            if stopping:
+                break
+    bar.close()
+    ckpt.close()
+    if tb is not None:
+        tb.close()
+    if stop.signum is not None:
+        print(f"stopped by signal {stop.signum} after chunk {chunk}; resume with "
+              f"--resume --logdir={run_dir}", file=sys.stderr)
+        raise SystemExit(128 + stop.signum)
+    return run_dir
+
+
+if __name__ == "__main__":
+    main()

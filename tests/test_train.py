@@ -1,0 +1,162 @@
+"""s2p_jax.train and s2p_jax.checkpoint on a toy pixel env (fast compiles, CPU).
+
+The env is tests/toy_pixel_env.py behind the train loop's env protocol
+(`train.EnvFns`); experiments.run with the MJX env is tests/test_train_run.py.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+import toy_pixel_env as T
+from s2p_jax import checkpoint, train
+from s2p_jax.agents import common, drqv2, s2p_drqv2
+
+CFG = T.ToyConfig(res=16, decisions=6)
+AGENT = common.DrQV2Config(batch_size=8, channels=(8, 8), feature_dim=8, hidden_dims=(16,),
+                           conv_impl="im2col", num_expl_frames=40, aug_pad=1)
+
+
+@struct.dataclass
+class ToyS:
+    toy: T.ToyState
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    first: jax.Array
+    frames: jax.Array
+    succ: jax.Array
+    rng: jax.Array
+
+
+def toy_reset(rng):
+    rng, key = jax.random.split(rng)
+    t = T.reset(CFG, key)
+    return ToyS(toy=t, obs=t.stack, reward=jnp.zeros(()), done=jnp.zeros((), bool),
+                first=jnp.ones((), bool), frames=jnp.zeros((), jnp.int32),
+                succ=jnp.zeros((), bool), rng=rng)
+
+
+def toy_step_stream(state, stream, action):
+    """S2P-shaped: stream 0 moves (x, y, z), stream 1 moves z; one env step each."""
+    dxyz = action[:3] if stream == 0 else jnp.concatenate([jnp.zeros(2), action])
+    nt = T._physics(CFG, state.toy, dxyz)
+    r, succ = T.reward_fn(CFG, nt)
+    t = nt.t + (1 if stream == 1 else 0)
+    nt = nt.replace(t=t)
+    done = succ | ((t >= CFG.decisions) if stream == 1 else False)
+    nxt = state.replace(toy=nt, obs=nt.stack, reward=r, done=done, first=jnp.zeros((), bool),
+                        frames=state.frames + 1, succ=succ)
+    keep = state.replace(first=jnp.zeros((), bool))
+    return jax.tree.map(lambda a, b: jnp.where(state.done, a, b), keep, nxt)
+
+
+def toy_auto_reset(state):
+    fresh = toy_reset(state.rng)
+    return jax.tree.map(lambda a, b: jnp.where(state.done, a, b), fresh, state)
+
+
+ENV = train.EnvFns(reset=toy_reset, step_stream=toy_step_stream, auto_reset=toy_auto_reset,
+                   success=lambda s: s.succ, action_dims=(4, 1), obs_shape=(3, 16, 16, 3),
+                   frames_per_decision=2, decisions_per_episode=CFG.decisions)
+SPEC = s2p_drqv2.make_spec(ENV.obs_shape, 4, 1, AGENT)
+TCFG = train.TrainConfig(num_envs=2, num_seeds=2, chunk_iters=4, utd=1, warmup_frames=24,
+                         capacity_per_env=40, eval_episodes=3)
+
+
+@pytest.fixture(scope="module")
+def fns():
+    return train.make_train(ENV, common, SPEC, TCFG)
+
+
+def _host(m):
+    return jax.tree.map(np.asarray, m)
+
+
+def test_warmup_then_utd_updates(fns):
+    init, run_chunk, _ = fns
+    st = jax.jit(init)(train.seed_keys(0, 2))
+    st, m0 = run_chunk(st)
+    st, m1 = run_chunk(st)
+    m0, m1 = _host(m0), _host(m1)
+    n_warm = train.warmup_iters(ENV, SPEC, TCFG)                     # 6 vector steps
+    assert n_warm == 6 and (m0["updates"] == 0).all()
+    assert (m1["updates"] == (8 - n_warm + 1) * TCFG.updates_per_iter).all()
+    assert int(st.iteration) == 8 and st.seeds.frames.shape == (2,)
+    assert (np.asarray(st.seeds.replay.pos) == 8).all()
+    assert (m0["env_frames"] == 16).all()                            # 4 steps x 2 envs x 2 frames
+    assert not np.allclose(m1["critic_loss"][0], m1["critic_loss"][1])  # seeds differ
+
+
+def test_chunk_has_no_host_transfers(fns):
+    init, run_chunk, evaluate = fns
+    st = jax.jit(init)(train.seed_keys(1, 2))
+    st, _ = run_chunk(st)                                            # compile outside the guard
+    keys = jax.device_put(train.eval_keys(1, 2, 0))
+    evaluate(st.seeds.agent, keys)
+    with jax.transfer_guard("disallow"):
+        st, m = run_chunk(st)
+        st, m = run_chunk(st)
+        ev, video = evaluate(st.seeds.agent, keys)
+    assert _host(m)["updates"].shape == (2,)
+    assert video.shape == (2, 1 + 2 * CFG.decisions, 16, 16, 3) and video.dtype == jnp.uint8
+    assert ((np.asarray(ev["eval_success"]) >= 0) & (np.asarray(ev["eval_success"]) <= 1)).all()
+
+
+def test_checkpoint_restore_continues_bit_exactly(fns, tmp_path):
+    init, run_chunk, _ = fns
+    st = jax.jit(init)(train.seed_keys(2, 2))
+    for _ in range(2):
+        st, _ = run_chunk(st)
+    ck = checkpoint.Checkpointer(str(tmp_path / "ck"))
+    ck.save(2, st, {"chunk": 2})
+    abstract = jax.eval_shape(init, train.seed_keys(2, 2))
+    ref = []
+    for _ in range(2):
+        st, m = run_chunk(st)
+        ref.append(_host(m))
+    restored, meta = ck.restore(abstract)
+    assert meta == {"chunk": 2}
+    for r in ref:
+        restored, m = run_chunk(restored)
+        for k in r:
+            np.testing.assert_array_equal(_host(m)[k], r[k], err_msg=k)
+    ck.close()
+    with pytest.raises(checkpoint.CheckpointError, match="no checkpoint"):
+        checkpoint.Checkpointer(str(tmp_path / "empty")).restore(abstract)
+
+
+@pytest.mark.slow
+def test_two_cpu_devices_shard_seeds_and_envs(tmp_path):
+    """Seeds (2 seeds) and envs (1 seed, 2 envs) sharded over 2 forced host devices."""
+    code = f"""
+import sys; sys.path.insert(0, {os.path.dirname(__file__)!r})
+import dataclasses, jax, numpy as np
+import test_train as TT
+from s2p_jax import train
+from s2p_jax.agents import common
+assert len(jax.devices()) == 2
+mesh = jax.sharding.Mesh(np.array(jax.devices()), ("d",))
+for seeds in (2, 1):
+    tcfg = dataclasses.replace(TT.TCFG, num_seeds=seeds)
+    init0, _, _ = train.make_train(TT.ENV, common, TT.SPEC, tcfg)
+    keys = train.seed_keys(0, seeds)
+    sh = train.state_shardings(jax.eval_shape(init0, keys), mesh)
+    init, run_chunk, _ = train.make_train(TT.ENV, common, TT.SPEC, tcfg, sh)
+    st = jax.jit(init, out_shardings=sh)(keys)
+    st, m = run_chunk(st)
+    spec = st.seeds.replay.frames.sharding.spec
+    print(seeds, spec, np.asarray(m["env_frames"]))
+    assert len(st.seeds.replay.frames.sharding.device_set) == 2
+"""
+    env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]

@@ -1,0 +1,109 @@
+"""experiments.run end to end on the MJX env (CPU, tiny): outputs, stop + resume = uninterrupted, errors.
+
+One static config for every run here, so the chunk / eval / init programs
+compile once (experiments.run.build memoises them; ~3-4 min on 2 cores cold,
+the persistent compilation cache makes re-runs fast).
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from experiments import run, validate
+
+TINY = ["--preset=smoke", "--task=square", "--frames=160", "--log_every=40", "--warmup_frames=40",
+        "--num_expl_frames=40", "--eval_every=80", "--checkpoint_every=80", "--max_episode_steps=20",
+        "--image_size=16", "--eval_episodes=2", "--num_envs=2", "--no_progress"]
+VOLATILE = ("fps", "chunk_seconds")
+
+
+def _lines(run_dir):
+    with open(os.path.join(run_dir, "metrics.jsonl")) as fh:
+        return [json.loads(x) for x in fh]
+
+
+def _stable(lines):
+    return [{k: v for k, v in x.items() if k not in VOLATILE} for x in lines]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    full = run.main(TINY + [f"--logdir={root}/full"])
+    part = run.main(TINY + [f"--logdir={root}/part", "--stop_after_chunks=2"])
+    stopped = _lines(part)
+    shutil.copytree(part, f"{root}/stopped_copy")
+    run.main(["--resume", f"--logdir={part}", "--no_progress"])
+    return {"root": root, "full": full, "part": part, "stopped": stopped}
+
+
+def test_outputs(runs):
+    d = runs["full"]
+    cfg = json.load(open(os.path.join(d, "config.json")))
+    assert cfg["run"]["task"] == "square" and cfg["derived"]["total_chunks"] == 4
+    lines = _lines(d)
+    assert [x["frames"] for x in lines] == [0, 40, 80, 120, 160]
+    for key in ("frames", "seed", "train_return", "eval_success", "eval_return", "fps"):
+        assert all(key in x for x in lines)
+    assert lines[-1]["eval_success"] is not None and lines[-1]["updates"] > 0
+    steps = sorted(int(s) for s in os.listdir(os.path.join(d, "checkpoints")) if s.isdigit())
+    assert steps[-1] == 4
+    assert any(f.endswith(".gif") for f in os.listdir(os.path.join(d, "videos")))
+
+
+def test_resume_continues_exactly(runs):
+    assert len(runs["stopped"]) == 3                       # chunk 0 eval line + 2 chunks
+    assert _stable(_lines(runs["part"])) == _stable(_lines(runs["full"]))
+
+
+def test_resume_errors_leave_the_run_alone(runs):
+    root = runs["root"]
+    bad = f"{root}/corrupt"
+    shutil.copytree(f"{root}/stopped_copy", bad)
+    ck = os.path.join(bad, "checkpoints")
+    for step in os.listdir(ck):
+        for dirpath, _, files in os.walk(os.path.join(ck, step, "state")):
+            for f in files:
+                with open(os.path.join(dirpath, f), "wb") as fh:
+                    fh.write(b"garbage")
+    before = open(os.path.join(bad, "metrics.jsonl")).read()
+    with pytest.raises(validate.UsageError, match="unreadable"):
+        run.main(["--resume", f"--logdir={bad}", "--no_progress"])
+    assert open(os.path.join(bad, "metrics.jsonl")).read() == before
+    shutil.rmtree(ck)
+    with pytest.raises(validate.UsageError, match="checkpoint"):
+        run.main(["--resume", f"--logdir={bad}", "--no_progress"])
+    with pytest.raises(validate.UsageError, match="missing config.json"):
+        run.main(["--resume", f"--logdir={root}/nothing_here"])
+    with pytest.raises(validate.UsageError, match="exists and is not empty"):
+        run.main(TINY + [f"--logdir={runs['full']}"])
+    with pytest.raises(validate.UsageError, match="differs"):
+        run.main(["--resume", f"--logdir={runs['part']}", "--num_envs=4"])
+
+
+@pytest.mark.parametrize("flag, message", [
+    ("--task=hexagon", "unknown task 'hexagon'; allowed: square"),
+    ("--method=ppo", "unknown method 'ppo'; allowed: s2p_drqv2, drqv2"),
+    ("--method=maple", "not implemented yet"),
+    ("--preset=huge", "unknown preset 'huge'; allowed: default, smoke"),
+    ("--num_envs=0", "--num_envs=0 must be an integer"),
+    ("--max_episode_steps=21", "not a multiple of the 2 env steps"),
+    ("--image_size=4", "--image_size=4 must be an integer in [8, 512]"),
+])
+def test_bad_flags_one_line(flag, message, tmp_path):
+    with pytest.raises(validate.UsageError) as e:
+        run.resolve(TINY + [flag, f"--logdir={tmp_path}/x"])
+    assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_bad_flag_cli_has_no_traceback(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "experiments.run", "--task=hexagon", f"--logdir={tmp_path}/x"],
+                       capture_output=True, text=True, cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert p.returncode != 0
+    err = [x for x in p.stderr.splitlines() if "warp" not in x]
+    assert err == ["error: unknown task 'hexagon'; allowed: " + ", ".join(run.presets.TASKS)], p.stderr
