@@ -279,6 +279,9 @@ class PegInHole:
 
     def _metrics(self, data, force, blowup):
         ds1, ds2, angle, depth, _ = self.pose_errors(data)
+        contact = data._impl.contact
+        penetration = (jnp.maximum(-jnp.min(jnp.where(contact.efc_address >= 0, contact.dist, 0.0)), 0.0)
+                       if contact.dist.shape[0] else jnp.zeros(()))
         return {"success": ds2 <= self.config.reward.complete_dist, "stage": self.stage(data),
                 "contact_force": jnp.linalg.norm(force), "depth": depth, "ds1": ds1,
-                "orientation_error": angle, "blowup": blowup}
+                "orientation_error": angle, "blowup": blowup, "penetration": penetration}
