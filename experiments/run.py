@@ -41,8 +41,8 @@ class Method:
     force_scheme: str     # scheme under the force penalty (SPEC.md s3, s6)
 
     def make_spec(self, obs_shape, action_dims, agent_config):
-        from s2p_jax.agents.common import AgentSpec
-        return AgentSpec(obs_shape=tuple(obs_shape), action_dims=tuple(action_dims), config=agent_config)
+        """The agent module's make_spec(obs_shape, *per-stream dims, config=...)."""
+        return importlib.import_module(self.agent).make_spec(tuple(obs_shape), *action_dims, config=agent_config)
 
 
 METHODS = {

@@ -107,3 +107,52 @@ def test_bad_flag_cli_has_no_traceback(tmp_path):
     assert p.returncode != 0
     err = [x for x in p.stderr.splitlines() if "warp" not in x]
     assert err == ["error: unknown task 'hexagon'; allowed: " + ", ".join(run.presets.TASKS)], p.stderr
+
+
+def test_seed_sweep_notebook_executes(tmp_path):
+    """The notebook end to end with the smoke preset, shrunk to this file's TINY run (one seed)."""
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    pytest.importorskip("ipykernel")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    nb = nbformat.read(os.path.join(root, "experiments/notebooks/seed_sweep.ipynb"), as_version=4)
+    flags = [f for f in TINY if not f.startswith("--preset")] + ["--num_seeds=1"]
+    env = {"SEED_SWEEP_FLAGS": json.dumps(flags), "SEED_SWEEP_LOGDIR": str(tmp_path)}
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        nbclient.NotebookClient(nb, timeout=1200, kernel_name="python3",
+                                resources={"metadata": {"path": root}}).execute()
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k)
+            else:
+                os.environ[k] = v
+    assert os.path.isfile(tmp_path / "curves.png")
+    assert os.path.isfile(tmp_path / "square" / "s2p_drqv2" / "metrics.jsonl")
+
+
+@pytest.mark.slow
+def test_sigterm_checkpoints_then_resume_matches(runs, tmp_path):
+    """A real signal: SIGTERM after the first chunk line, exit 143 with a checkpoint, resume = uninterrupted."""
+    import signal
+    import time
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    d = tmp_path / "killed"
+    p = subprocess.Popen([sys.executable, "-m", "experiments.run"] + TINY + [f"--logdir={d}"],
+                         cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    metrics = d / "metrics.jsonl"
+    deadline = time.time() + 900
+    while time.time() < deadline and p.poll() is None:
+        if metrics.exists() and len(metrics.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.5)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=900)
+    if p.returncode == 0:
+        pytest.skip("the run finished before the signal arrived")
+    assert p.returncode == 128 + signal.SIGTERM, err[-2000:]
+    assert "resume with --resume" in err
+    run.main(["--resume", f"--logdir={d}", "--no_progress"])
+    assert _stable(_lines(d)) == _stable(_lines(runs["full"]))
