@@ -413,6 +413,7 @@ def main(argv=None) -> str:
         os.makedirs(run_dir, exist_ok=True)
         ckpt = ckpt_lib.Checkpointer(ckpt_dir)
         state, chunk, n_lines = b.init(train.seed_keys(cfg.seed, cfg.num_seeds)), 0, 0
+    state = train.place(state, b.shardings)
     resolved = {"run": dataclasses.asdict(cfg),
                 "derived": {"chunk_iters": b.train_config.chunk_iters, "frames_per_chunk": b.frames_per_chunk,
                             "total_chunks": n_chunks, "total_frames": n_chunks * b.frames_per_chunk,

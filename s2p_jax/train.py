@@ -271,6 +271,12 @@ def state_shardings(abstract: TrainState, mesh, axis: str = "d"):
     return TrainState(seeds=seeds, iteration=rep)
 
 
+def place(state, shardings=None):
+    """Commit the state to its devices: jit caches on committed-ness, and restored
+    checkpoints are committed, so fresh and restored states must both be to share a compile."""
+    return jax.device_put(state, shardings if shardings is not None else jax.devices()[0])
+
+
 def seed_keys(seed: int, num_seeds: int) -> jax.Array:
     """(num_seeds, 2) raw uint32 keys for seeds seed, seed+1, ... (raw keys: orbax-friendly)."""
     return jnp.stack([jax.random.PRNGKey(seed + i) for i in range(num_seeds)])

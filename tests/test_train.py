@@ -113,7 +113,7 @@ def test_chunk_has_no_host_transfers(fns):
 
 def test_checkpoint_restore_continues_bit_exactly(fns, tmp_path):
     init, run_chunk, _ = fns
-    st = jax.jit(init)(train.seed_keys(2, 2))
+    st = train.place(jax.jit(init)(train.seed_keys(2, 2)))
     for _ in range(2):
         st, _ = run_chunk(st)
     ck = checkpoint.Checkpointer(str(tmp_path / "ck"))
@@ -125,10 +125,12 @@ def test_checkpoint_restore_continues_bit_exactly(fns, tmp_path):
         ref.append(_host(m))
     restored, meta = ck.restore(abstract)
     assert meta == {"chunk": 2}
+    compiled = run_chunk._cache_size()
     for r in ref:
         restored, m = run_chunk(restored)
         for k in r:
             np.testing.assert_array_equal(_host(m)[k], r[k], err_msg=k)
+    assert run_chunk._cache_size() == compiled            # restored state reuses the compile
     ck.close()
     with pytest.raises(checkpoint.CheckpointError, match="no checkpoint"):
         checkpoint.Checkpointer(str(tmp_path / "empty")).restore(abstract)

@@ -59,6 +59,8 @@ def test_outputs(runs):
 def test_resume_continues_exactly(runs):
     assert len(runs["stopped"]) == 3                       # chunk 0 eval line + 2 chunks
     assert _stable(_lines(runs["part"])) == _stable(_lines(runs["full"]))
+    cfg, _ = run.resolve(TINY + [f"--logdir={runs['root']}/unused"])
+    assert run.build(cfg).run_chunk._cache_size() == 1      # the resumed run reused the compile
 
 
 def test_resume_errors_leave_the_run_alone(runs):
