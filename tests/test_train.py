@@ -162,3 +162,38 @@ for seeds in (2, 1):
     env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"}
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=900)
     assert p.returncode == 0, p.stderr[-3000:]
+
+
+def test_plot_pools_seeds_per_task_and_method(tmp_path):
+    import json
+    from experiments import plot
+    dirs = []
+    for task in ("square", "x_shape"):
+        for method, speed in (("s2p_drqv2", 2.0), ("drqv2", 1.0)):
+            d = tmp_path / f"{task}_{method}"
+            d.mkdir()
+            (d / "config.json").write_text(json.dumps({"run": {"task": task, "method": method,
+                                                               "force_penalty": False, "action_repeat": None}}))
+            with open(d / "metrics.jsonl", "w") as fh:
+                for seed in range(3):
+                    for frames in range(0, 60_001, 10_000):
+                        sr = min(1.0, speed * frames / 60_000 + 0.05 * seed)
+                        fh.write(json.dumps({"frames": frames, "seed": seed, "eval_success": sr}) + "\n")
+                        fh.write(json.dumps({"frames": frames + 1, "seed": seed, "eval_success": None}) + "\n")
+            dirs.append(str(d))
+    _, curves = plot.load_run(dirs[0])
+    x, mean, std, n = plot.aggregate(curves)
+    assert n == 3 and len(x) == 7 and mean[-1] == 1.0 and std[0] > 0
+    out = plot.plot(dirs, str(tmp_path / "fig.png"))
+    assert os.path.getsize(out) > 10_000
+
+
+@pytest.mark.parametrize("preset", ["default", "smoke", "fig_benchmark", "fig_force", "ablation_ar"])
+def test_presets_resolve_and_validate(preset, tmp_path):
+    from experiments import presets, run
+    cfg, _ = run.resolve([f"--preset={preset}", f"--logdir={tmp_path}/r"])
+    assert cfg.preset == preset
+    if preset == "default":
+        assert (cfg.frames, cfg.utd, cfg.batch_size, cfg.image_size, cfg.channels, cfg.hidden_dims) == \
+            (60_000, 2, 256, 96, (32, 64, 128, 256), (1024, 1024))
+    assert all(c.startswith("python -m experiments.run") for c in presets.commands(preset))
