@@ -22,10 +22,10 @@ PRESETS: dict[str, dict] = {
     "default": {},
     # Finishes on a 2-core CPU in a few minutes (mostly MJX compile time): tiny
     # images and networks, 2 envs, short episodes, a few thousand frames.
-    "smoke": dict(frames=1_200, num_envs=2, utd=1, batch_size=16, image_size=24, eval_every=600,
-                  eval_episodes=2, checkpoint_every=600, log_every=200, warmup_frames=200,
-                  num_expl_frames=200, max_episode_steps=40, channels=(8, 16), feature_dim=16,
-                  hidden_dims=(32,), conv_impl="im2col", videos=2),
+    "smoke": dict(frames=4_000, num_envs=2, utd=2, batch_size=16, image_size=24, eval_every=1_000,
+                  eval_episodes=4, checkpoint_every=2_000, log_every=200, warmup_frames=400,
+                  num_expl_frames=400, max_episode_steps=40, channels=(8, 16), feature_dim=16,
+                  hidden_dims=(32,), conv_impl="im2col", videos=3),
     # Fig. rr_2: ten tasks, S2P-DrQ-v2 vs DrQ-v2, 5 seeds, no force penalty.
     "fig_benchmark": dict(num_seeds=5),
     # Fig. rr_force: force-penalised X / V; DrQ-v2 runs its planned AR-1 sequence.
