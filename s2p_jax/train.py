@@ -159,7 +159,7 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
             discount=jnp.where(success, 0.0, 1.0),
             first=start.first & ~last, last=last)
         rb = replay_lib.add(s.replay, **slot)
-        new_env = _where(last, v_auto_reset(start), e)
+        new_env = _where(last, start, e)      # `iteration` resets the `last` envs
         ret = s.ep_return + slot["reward"]
         steps = jnp.sum(jnp.where(last, 0, e.frames - start.frames))
         stats = dict(ep_return_sum=jnp.sum(jnp.where(ended, ret, 0.0)),
@@ -167,14 +167,20 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
                      reward_sum=jnp.sum(slot["reward"]), active=jnp.sum(~last))
         s = s.replace(replay=rb, env=new_env, rng=rng, frames=s.frames + steps,
                       ep_return=jnp.where(ended, 0.0, ret))
-        return s, k_upd, stats
+        return s, k_upd, stats, last
 
     def update_seed(s: SeedState, key):
         a, m = agent.update_many(s.agent, s.replay, key, s.frames, config.updates_per_iter)
         return s.replace(agent=a), m
 
+    def reset_last(seeds, last):
+        return jax.vmap(lambda s, l: s.replace(env=_where(l, v_auto_reset(s.env), s.env)))(seeds, last)
+
     def iteration(ts: TrainState, _):
-        seeds, k_upd, stats = jax.vmap(collect)(ts.seeds)
+        seeds, k_upd, stats, last = jax.vmap(collect)(ts.seeds)
+        # Resets (IK + forward + render) only on vector steps where some episode
+        # ended; outside the seed vmap so the predicate stays unbatched.
+        seeds = jax.lax.cond(jnp.any(last), reset_last, lambda x, _: x, seeds, last)
         it = ts.iteration + 1
         m_shape = jax.eval_shape(lambda x, k: jax.vmap(update_seed)(x, k)[1], seeds, k_upd)
         zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), m_shape)
