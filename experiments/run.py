@@ -66,6 +66,7 @@ class RunConfig:
     utd: int = 2
     batch_size: int = 256
     force_penalty: bool = False
+    terminal_on_success: bool = False
     action_repeat: int | None = None
     eval_every: int = 2_500
     eval_episodes: int = 10
@@ -99,6 +100,8 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "utd": (int, "updates per collected transition (utd * num_envs per vector step)"),
     "batch_size": (int, "replay batch per update"),
     "force_penalty": (bool, "force-penalised reward; S2P uses (x, y, 0, r)+(z), DrQ-v2 the planned AR-1 sequence"),
+    "terminal_on_success": (bool, "success ends the episode without bootstrap (discount 0); "
+                            "default: the paper's truncation, which bootstraps"),
     "action_repeat": (int, "action repeat per primitive (default: 1 for S2P, 2 for DrQ-v2, 1 planned)"),
     "eval_every": (int, "env frames between evaluations (also one at 0 and at the end)"),
     "eval_episodes": (int, "deterministic eval episodes per seed (parallel eval envs)"),
@@ -301,7 +304,8 @@ def build(cfg: RunConfig) -> Built:
     tcfg = train.TrainConfig(num_envs=cfg.num_envs, num_seeds=cfg.num_seeds,
                              chunk_iters=chunk_iters(cfg, fpd), utd=cfg.utd,
                              warmup_frames=cfg.warmup_frames, capacity_per_env=_capacity(cfg, scheme),
-                             eval_episodes=cfg.eval_episodes)
+                             eval_episodes=cfg.eval_episodes,
+                             terminal_on_success=cfg.terminal_on_success)
     agent = importlib.import_module(METHODS[cfg.method].agent)
     shardings = None
     if len(jax.devices()) > 1:

@@ -64,6 +64,11 @@ class TrainConfig:
     warmup_frames: int = 4000       # nominal frames before the first update (DrQ-v2 num_seed_frames)
     capacity_per_env: int = 1000    # replay slots per env (see replay.default_capacity_per_env)
     eval_episodes: int = 10         # eval envs per seed, one episode each
+    # The paper "marks the episode successful and then truncates" it: a truncation
+    # bootstraps (discount 1). True stores discount 0 at success instead. With the
+    # staged reward, no bootstrap makes hovering just short of completion worth
+    # more than completing (4.96 per step forever vs 10 once; seen on the toy task).
+    terminal_on_success: bool = False
 
     @property
     def updates_per_iter(self) -> int:
@@ -156,7 +161,7 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
             frames=_where(last, frames_term, frames_new),
             action=jnp.where(last[:, None], 0.0, action),
             reward=jnp.where(last, 0.0, e.reward),
-            discount=jnp.where(success, 0.0, 1.0),
+            discount=jnp.where(success & config.terminal_on_success, 0.0, 1.0),
             first=start.first & ~last, last=last)
         rb = replay_lib.add(s.replay, **slot)
         new_env = _where(last, start, e)      # `iteration` resets the `last` envs

@@ -197,3 +197,21 @@ def test_presets_resolve_and_validate(preset, tmp_path):
         assert (cfg.frames, cfg.utd, cfg.batch_size, cfg.image_size, cfg.channels, cfg.hidden_dims) == \
             (60_000, 2, 256, 96, (32, 64, 128, 256), (1024, 1024))
     assert all(c.startswith("python -m experiments.run") for c in presets.commands(preset))
+
+
+@pytest.mark.parametrize("terminal", [False, True])
+def test_success_discount_follows_the_truncation_reading(terminal):
+    """Default (paper: success truncates) stores discount 1; terminal_on_success stores 0."""
+    def always_succeed(state, stream, action):
+        nxt = toy_step_stream(state, stream, action)
+        return jax.tree.map(lambda a, b: jnp.where(state.done, a, b), state,
+                            nxt.replace(done=jnp.ones((), bool), succ=jnp.ones((), bool)))
+    env = dataclasses.replace(ENV, step_stream=always_succeed)
+    cfg = dataclasses.replace(TCFG, num_seeds=1, warmup_frames=10_000, terminal_on_success=terminal)
+    init, run_chunk, _ = train.make_train(env, common, SPEC, cfg)
+    st, _ = run_chunk(jax.jit(init)(train.seed_keys(0, 1)))
+    rb = st.seeds.replay
+    written = np.arange(rb.reward.shape[-1]) < int(np.asarray(rb.pos).reshape(-1)[0])
+    transitions = written & ~np.asarray(rb.last)[0, 0]
+    assert transitions.sum() >= 2  # every other slot is a success, then a terminal slot
+    assert np.all(np.asarray(rb.discount)[0, 0][transitions] == (0.0 if terminal else 1.0))
