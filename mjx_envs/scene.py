@@ -69,6 +69,7 @@ COLORS = {
 }
 VISUAL_GROUP = 1      # seen by the camera, never collides
 COLLISION_GROUP = 3   # collides, not drawn (the renderer skips group >= 3)
+SITE_GROUP = 4        # code-only sites, hidden from MuJoCo's own renderer too
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,7 +176,7 @@ def build_spec(config: SceneConfig) -> tuple[mujoco.MjSpec, shapes.TaskGeometry]
         _box_geom(body, f"{name}_vis", *_LINK_EXTENTS[name], COLORS["robot"])
         bodies[name] = body
     link7 = bodies["link7"]
-    link7.add_site(name="attachment_site", pos=(0, 0, FLANGE_OFFSET))
+    link7.add_site(name="attachment_site", pos=(0, 0, FLANGE_OFFSET), group=SITE_GROUP)
 
     # --- gripper: one rigid body at the flange (base rotated -90 deg about z) ---
     gripper = link7.add_body(name="gripper", pos=(0, 0, FLANGE_OFFSET + _GRIPPER_MOUNT_Z),
@@ -192,16 +193,15 @@ def build_spec(config: SceneConfig) -> tuple[mujoco.MjSpec, shapes.TaskGeometry]
         # finger link from the gripper body down to the pad
         _box_geom(gripper, f"{side}_finger_vis", (s * finger_x - 0.004, -0.01, 0.11),
                   (s * finger_x + 0.004, 0.01, pad_z[0]), COLORS["gripper"])
-    guard = _box_geom(gripper, "finger_guard", (-finger_x - _PAD_HALF[1], -_PAD_HALF[0], pad_z[0]),
-                      (finger_x + _PAD_HALF[1], _PAD_HALF[0], pad_z[1]), (0, 0, 0, 0), COLLISION_GROUP)
-    del guard
+    _box_geom(gripper, "finger_guard", (-finger_x - _PAD_HALF[1], -_PAD_HALF[0], pad_z[0]),
+              (finger_x + _PAD_HALF[1], _PAD_HALF[0], pad_z[1]), (0, 0, 0, 0), COLLISION_GROUP)
 
     # wrist camera on a bracket beside the gripper, aimed at the peg tip
     tip_z = _PAD_TIP_Z - PEG_GRIP_DEPTH + shapes.PEG_HEIGHT
     cam_pos = np.array([0.0, -0.085, 0.085])
     _box_geom(gripper, "camera_bracket_vis", (-0.006, cam_pos[1] + 0.01, 0.06), (0.006, -0.0375, 0.07),
               COLORS["camera"])
-    _box_geom(gripper, "camera_body_vis", cam_pos + (-0.045, -0.0125, -0.013) + (0, 0, 0.0),
+    _box_geom(gripper, "camera_body_vis", cam_pos + (-0.045, -0.0125, -0.013),
               cam_pos + (0.045, 0.0125, -0.0), COLORS["camera"])
     gripper.add_camera(name="wrist_cam", pos=cam_pos - (0, 0, 0.014),
                        quat=_look_at_quat(cam_pos - (0, 0, 0.014), (0.0, 0.0, tip_z + 0.02),
@@ -216,15 +216,15 @@ def build_spec(config: SceneConfig) -> tuple[mujoco.MjSpec, shapes.TaskGeometry]
     peg.explicitinertial = True
     for i, piece in enumerate(geom.peg):
         _add_prism(spec, peg, f"peg_{i}", piece, COLORS["peg"])
-    peg.add_site(name="peg_tip", pos=(0, 0, 0))
+    peg.add_site(name="peg_tip", pos=(0, 0, 0), group=SITE_GROUP)
 
     # --- fixture: hole walls, floor; top surface at FIXTURE_HEIGHT ---
     fixture = world.add_body(name="fixture", pos=(*HOLE_XY, FIXTURE_HEIGHT))
     for i, wall in enumerate(geom.hole_walls):
         _add_prism(spec, fixture, f"hole_wall_{i}", wall, COLORS["fixture"])
     _add_prism(spec, fixture, "fixture_floor", geom.fixture_floor, COLORS["floor"])
-    fixture.add_site(name="hole_top", pos=(0, 0, 0))
-    fixture.add_site(name="hole_bottom", pos=(0, 0, -geom.hole_depth))
+    fixture.add_site(name="hole_top", pos=(0, 0, 0), group=SITE_GROUP)
+    fixture.add_site(name="hole_bottom", pos=(0, 0, -geom.hole_depth), group=SITE_GROUP)
 
     # --- actuators: joint torques ---
     for i, limit in enumerate(TORQUE_LIMITS):

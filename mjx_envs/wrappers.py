@@ -138,18 +138,24 @@ class SchemeEnv:
     def step_stream(self, state: SchemeState, stream: int, action: jax.Array) -> SchemeState:
         """Execute primitive `stream` (static) with the policy's action; push the new frame."""
         prim = self.scheme.streams[stream]
-        env_state, done = state.env, state.done
-        reward = jnp.zeros(())
-        executed = jnp.zeros((), bool)
-        frames = state.frames
-        for _ in range(prim.repeat):
-            for sub in prim.sub_steps:
+
+        def repeat_once(carry, _):
+            env_state, done, reward, executed, frames = carry
+            for sub in prim.sub_steps:  # a planned sequence is unrolled; repeats are scanned
                 nxt = self.env.step(env_state, self.command(stream, action, sub))
                 env_state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), env_state, nxt)
                 reward = reward + jnp.where(done, 0.0, nxt.reward)
                 executed = executed | ~done
                 frames = frames + (~done).astype(jnp.int32)
                 done = done | nxt.done
+            return (env_state, done, reward, executed, frames), None
+
+        carry = (state.env, state.done, jnp.zeros(()), jnp.zeros((), bool), state.frames)
+        if prim.repeat == 1:
+            carry, _ = repeat_once(carry, None)
+        else:  # one compiled copy of the physics however many repeats
+            carry, _ = jax.lax.scan(repeat_once, carry, None, length=prim.repeat)
+        env_state, done, reward, executed, frames = carry
         reward = jnp.where(executed, reward, state.reward)
         return state.replace(env=env_state, obs=_push(state.obs, env_state.obs), reward=reward,
                              done=done, first=jnp.zeros((), bool), frames=frames)

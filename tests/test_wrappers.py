@@ -77,3 +77,20 @@ def test_cli_errors_are_one_line(capsys):
         with pytest.raises(SystemExit) as e:
             oracle.main(argv)
         assert msg in str(e.value) and "\n" not in str(e.value)
+
+
+def test_action_repeat_runs_the_primitive_n_times_and_sums_reward():
+    env = make_env()
+    single = wrappers.SchemeEnv(env, wrappers.make_scheme("single"))
+    repeated = wrappers.SchemeEnv(env, wrappers.make_scheme("drqv2"))  # AR 2
+    a = jnp.array([0.5, -0.3, -0.8, 0.2])
+    s0 = single.reset(jax.random.PRNGKey(4))
+    one = jax.jit(lambda s: single.step_stream(s, 0, a))
+    s1 = one(s0)
+    s2 = one(s1)
+    r = jax.jit(lambda s: repeated.step_stream(s, 0, a))(s0)
+    assert int(r.frames) == 2
+    np.testing.assert_allclose(np.asarray(r.env.data.qpos), np.asarray(s2.env.data.qpos), atol=1e-5)
+    np.testing.assert_allclose(float(r.reward), float(s1.reward) + float(s2.reward), rtol=1e-5)
+    # the stack is pushed once per primitive, not per repeat
+    np.testing.assert_array_equal(np.asarray(r.obs)[:2], np.asarray(s0.obs)[1:])
