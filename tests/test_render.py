@@ -44,6 +44,15 @@ def _jitted(tables):
     return jax.jit(lambda p, x: R.render_with_segmentation(tables, p, x))
 
 
+def _require_osmesa():
+    """MuJoCo's renderer is the reference: CI (tools/test.sh installs OSMesa) must have it."""
+    ok, why = _osmesa_ok()
+    if not ok:
+        if os.environ.get("CI"):
+            pytest.fail(f"MuJoCo's reference renderer is unavailable in CI: {why}")
+        pytest.skip(why)
+
+
 def _osmesa_ok():
     try:
         r = mujoco.Renderer(rc.test_scene_model(), 8, 8)
@@ -63,9 +72,7 @@ def test_tables_skip_invisible_geoms():
 
 
 def test_segmentation_matches_mujoco():
-    ok, why = _osmesa_ok()
-    if not ok:
-        pytest.skip(why)
+    _require_osmesa()
     model, tables = _scene()
     datas = rc.random_states(model, 6, seed=0)
     _, ours = rc.our_frames(model, datas, "wrist_cam", SIZE, SIZE)
@@ -78,13 +85,8 @@ def test_segmentation_matches_mujoco():
 
 @pytest.mark.parametrize("overview", [False, True])
 def test_lead_scene_matches_mujoco(overview):
-    ok, why = _osmesa_ok()
-    if not ok:
-        pytest.skip(why)
-    try:
-        model, cam = rc.load_task("x_shape", overview)
-    except Exception as e:  # noqa: BLE001
-        pytest.skip(f"mjx_envs.scene not usable yet: {e!r}")
+    _require_osmesa()
+    model, cam = rc.load_task("x_shape", overview)
     datas = rc.random_states(model, 2, seed=0)
     _, ours = rc.our_frames(model, datas, cam, SIZE, SIZE)
     _, theirs = rc.mujoco_frames(model, datas, cam, SIZE, SIZE)
