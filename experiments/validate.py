@@ -33,14 +33,6 @@ def num_envs(value, multiple_of: int = 1) -> int:
     return value
 
 
-def clearance(value: float) -> float:
-    try:
-        shapes.task_geometry("square", value)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    return value
-
-
 def nonnegative_int(flag: str, value) -> int:
     if not isinstance(value, int) or value < 0:
         raise UsageError(f"--{flag}={value!r} must be a non-negative integer")

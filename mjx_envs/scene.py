@@ -89,14 +89,9 @@ class SceneConfig:
 class SceneInfo:
     """Ids and static facts the env, controller and renderer need."""
     task: shapes.TaskGeometry
-    joint_qpos_adr: np.ndarray
-    joint_dof_adr: np.ndarray
     peg_body: int
     tip_site: int
-    hole_top_site: int
-    hole_bottom_site: int
     camera: int
-    peg_geoms: np.ndarray
     hole_surface_z: float
     hole_xy: np.ndarray
 
@@ -254,18 +249,11 @@ def build_model(config: SceneConfig | str = SceneConfig()) -> tuple[mujoco.MjMod
     spec, geom = build_spec(config)
     model = spec.compile()
     name2id = lambda kind, name: mujoco.mj_name2id(model, kind, name)  # noqa: E731
-    joints = [name2id(mujoco.mjtObj.mjOBJ_JOINT, f"joint{i + 1}") for i in range(7)]
-    peg_geoms = [name2id(mujoco.mjtObj.mjOBJ_GEOM, f"peg_{i}") for i in range(len(geom.peg))]
     info = SceneInfo(
         task=geom,
-        joint_qpos_adr=np.array([model.jnt_qposadr[j] for j in joints]),
-        joint_dof_adr=np.array([model.jnt_dofadr[j] for j in joints]),
         peg_body=name2id(mujoco.mjtObj.mjOBJ_BODY, "peg"),
         tip_site=name2id(mujoco.mjtObj.mjOBJ_SITE, "peg_tip"),
-        hole_top_site=name2id(mujoco.mjtObj.mjOBJ_SITE, "hole_top"),
-        hole_bottom_site=name2id(mujoco.mjtObj.mjOBJ_SITE, "hole_bottom"),
         camera=name2id(mujoco.mjtObj.mjOBJ_CAMERA, "wrist_cam"),
-        peg_geoms=np.array(peg_geoms),
         hole_surface_z=FIXTURE_HEIGHT,
         hole_xy=np.array(HOLE_XY),
     )
