@@ -3,18 +3,20 @@
     python -m experiments.bench_learner                # GPU: batch 256, 96x96, 50 updates
     python -m experiments.bench_learner --quick        # CPU smoke run
     python -m experiments.bench_learner --conv_dtype float32,bfloat16
+    python -m experiments.bench_learner --precision default,float32 --profile /tmp/prof
 
 Times `update_many` (sample -> augment -> critic -> actor -> Polyak, in one
 lax.scan of --updates updates, state donated), block_until_ready, compile
-excluded. FLOPs come from XLA's cost analysis of ONE compiled `update` plus
-one `sample` (cost analysis counts a while-loop body once, so the scan's own
-number is not per update). S2P = two streams, four Q heads; DrQ-v2 = one
+excluded. FLOPs come from XLA:CPU's cost analysis of ONE `update` plus one
+`sample` (cost analysis counts a while-loop body once, so the scan's own
+number is not per update; XLA:GPU's does not count cuDNN convolutions). S2P = two streams, four Q heads; DrQ-v2 = one
 stream, two Q heads; paper-default widths.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import statistics
 import time
 
@@ -22,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments import profile_trace
 from s2p_jax import replay as R
 from s2p_jax.agents import common, drqv2, s2p_drqv2
 
@@ -31,6 +34,31 @@ def _flops(compiled) -> float:
     if isinstance(ca, (list, tuple)):
         ca = ca[0] if ca else {}
     return float((ca or {}).get("flops", float("nan")))
+
+
+def count_flops(spec, state, rb) -> float:
+    """FLOPs of one `update` plus one `sample`, from XLA:CPU's cost analysis.
+
+    Counted on CPU (abstract inputs, nothing runs) because XLA:GPU's cost
+    analysis does not see inside cuDNN convolution calls; the conv impl is
+    'xla' so the count is of the convolutions themselves.
+    """
+    cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
+    spec = dataclasses.replace(spec, config=dataclasses.replace(spec.config, conv_impl="xla"))
+    abstract = lambda tree: jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=cpu), tree)
+    st = abstract(state).replace(spec=spec)
+    rb_a = abstract(rb)
+    c = spec.config
+    key = jax.ShapeDtypeStruct((), jax.random.key(0).dtype, sharding=cpu)
+    step = jax.ShapeDtypeStruct((), jnp.int32, sharding=cpu)
+    batch_a = jax.eval_shape(lambda r, k: R.sample(r, k, c.batch_size, c.nstep, c.gamma),
+                             rb_a, key)
+    batch_a = abstract(batch_a)
+    f_upd = _flops(jax.jit(common.update).lower(st, batch_a, key, step).compile())
+    f_smp = _flops(jax.jit(R.sample, static_argnums=(2, 3, 4)).lower(
+        rb_a, key, c.batch_size, c.nstep, c.gamma).compile())
+    return f_upd + f_smp
 
 
 def _spec(agent: str, res: int, cfg: common.DrQV2Config):
@@ -53,7 +81,18 @@ def _replay(spec, num_envs=2, slots=64, seed=0):
 
 
 def bench_one(agent: str, conv_dtype: str, conv_impl: str, batch: int, res: int,
-              updates: int, repeats: int) -> dict:
+              updates: int, repeats: int, precision: str = "default",
+              profile_dir: str | None = None) -> dict:
+    """Time one config; `precision` is jax_default_matmul_precision for f32
+    convs and dots ('default' = the backend's choice, TF32 on recent GPUs)."""
+    if precision == "default":
+        return _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, profile_dir)
+    with jax.default_matmul_precision(precision):
+        r = _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, profile_dir)
+    return r
+
+
+def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, profile_dir):
     cfg = dataclasses.replace(common.DrQV2Config(), batch_size=batch, conv_dtype=conv_dtype,
                               conv_impl=conv_impl)
     spec = _spec(agent, res, cfg)
@@ -66,11 +105,7 @@ def bench_one(agent: str, conv_dtype: str, conv_impl: str, batch: int, res: int,
     compiled = many.lower(state, rb, jax.random.key(1), step, updates).compile()
     compile_s = time.perf_counter() - t0
 
-    batch0 = R.sample(rb, jax.random.key(2), batch, cfg.nstep, cfg.gamma)
-    f_upd = _flops(jax.jit(common.update).lower(state, batch0, jax.random.key(3), step).compile())
-    f_smp = _flops(jax.jit(R.sample, static_argnums=(2, 3, 4)).lower(
-        rb, jax.random.key(2), batch, cfg.nstep, cfg.gamma).compile())
-    flops = f_upd + f_smp
+    flops = count_flops(spec, state, rb)
 
     state, m = compiled(state, rb, jax.random.key(4), step)       # warm-up
     jax.block_until_ready((state, m))
@@ -81,6 +116,10 @@ def bench_one(agent: str, conv_dtype: str, conv_impl: str, batch: int, res: int,
         jax.block_until_ready((state, m))
         times.append((time.perf_counter() - t0) / updates)
     ms = 1e3 * statistics.median(times)
+    if profile_dir:
+        with jax.profiler.trace(profile_dir):
+            state, m = compiled(state, rb, jax.random.key(99), step)
+            jax.block_until_ready((state, m))
     return dict(agent=agent, conv_dtype=conv_dtype, conv_impl=conv_impl, batch=batch, res=res,
                 updates=updates, ms=ms, gflop=flops / 1e9, tflops=flops / (ms * 1e-3) / 1e12,
                 compile_s=compile_s, finite=bool(np.isfinite(float(m["critic_loss"]))))
@@ -95,6 +134,12 @@ def main(argv=None):
     p.add_argument("--res", type=int, default=96)
     p.add_argument("--updates", type=int, default=50)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--precision", default="default",
+                   help="comma list of jax_default_matmul_precision values: default, "
+                        "tensorfloat32, float32 (true f32), bfloat16")
+    p.add_argument("--profile", default=None, metavar="DIR",
+                   help="trace one extra scan per config into DIR/<agent>_<conv>_<precision> "
+                        "and print where the device time goes")
     p.add_argument("--quick", action="store_true", help="2 updates x 1 repeat (CPU smoke run)")
     a = p.parse_args(argv)
     if a.quick:
@@ -105,17 +150,24 @@ def main(argv=None):
     dev = jax.devices()[0]
     print(f"# jax {jax.__version__} on {dev.platform}:{getattr(dev, 'device_kind', '?')}, "
           f"batch {a.batch}, {a.res}x{a.res}, {a.updates} updates/scan, median of {a.repeats}")
-    hdr = f"{'agent':6} {'conv':9} {'impl':6} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
+    hdr = f"{'agent':6} {'conv':9} {'impl':6} {'precision':13} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
     print(hdr)
     print("-" * len(hdr))
     rows = []
     for agent in a.agents.split(","):
         for dt in a.conv_dtype.split(","):
-            r = bench_one(agent, dt, impl, a.batch, a.res, a.updates, a.repeats)
-            rows.append(r)
-            print(f"{r['agent']:6} {r['conv_dtype']:9} {r['conv_impl']:6} {r['ms']:9.2f} "
-                  f"{r['gflop']:10.2f} {r['tflops']:8.3f} {r['compile_s']:9.1f}"
-                  + ("" if r["finite"] else "  (non-finite loss!)"), flush=True)
+            for prec in a.precision.split(","):
+                pdir = os.path.join(a.profile, f"{agent}_{dt}_{prec}") if a.profile else None
+                r = bench_one(agent, dt, impl, a.batch, a.res, a.updates, a.repeats, prec, pdir)
+                r["precision"] = prec
+                rows.append(r)
+                print(f"{r['agent']:6} {r['conv_dtype']:9} {r['conv_impl']:6} {prec:13} {r['ms']:9.2f} "
+                      f"{r['gflop']:10.2f} {r['tflops']:8.3f} {r['compile_s']:9.1f}"
+                      + ("" if r["finite"] else "  (non-finite loss!)"), flush=True)
+                if pdir:
+                    lines = profile_trace.summarise(pdir, top=40)
+                    with open(pdir + ".txt", "w") as f:
+                        f.write("\n".join(lines) + "\n")
     return rows
 
 

@@ -389,6 +389,7 @@ class _Stop:
 
 def main(argv=None) -> str:
     """Run (or resume) training; returns the run directory."""
+    t_start = time.time()
     try:
         cfg, args = resolve(sys.argv[1:] if argv is None else list(argv))
     except validate.UsageError:
@@ -470,7 +471,8 @@ def main(argv=None) -> str:
         m = evaluate(0)
         write([{"frames": 0, "env_frames": 0, "seed": s, "chunk": 0, "train_return": None,
                 "eval_success": _scalar(m["eval_success"][i]), "eval_return": _scalar(m["eval_return"][i]),
-                "fps": None} for i, s in enumerate(seeds)])
+                "fps": None, "wall_seconds": round(time.time() - t_start, 1)}
+               for i, s in enumerate(seeds)])
         save(0)
 
     from tqdm import tqdm
@@ -496,7 +498,8 @@ def main(argv=None) -> str:
                         "train_episodes": int(m["train_episodes"][i]),
                         "eval_success": _scalar(ev["eval_success"][i]) if ev else None,
                         "eval_return": _scalar(ev["eval_return"][i]) if ev else None,
-                        "fps": round(fps, 2), "chunk_seconds": round(dt, 3)}
+                        "fps": round(fps, 2), "chunk_seconds": round(dt, 3),
+                        "wall_seconds": round(time.time() - t_start, 1)}
                 for k in ("train_reward", "updates", "critic_loss", "actor_loss", "critic_q",
                           "critic_target_q", "batch_reward", "stddev"):
                     if k in m:
