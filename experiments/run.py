@@ -80,6 +80,7 @@ class RunConfig:
     feature_dim: int = 64
     hidden_dims: tuple = (1024, 1024)
     conv_impl: str = "xla"
+    conv_dtype: str = "float32"
     videos: int = 4
     logdir: str = ""
 
@@ -113,6 +114,8 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "image_size": (int, "wrist-camera image side in pixels"),
     "feature_dim": (int, "actor/critic trunk width"),
     "conv_impl": (str, "encoder conv: xla (GPU) or im2col (fast in lax.scan on CPU)"),
+    "conv_dtype": (str, "encoder conv compute dtype: float32 (the paper) or bfloat16 (faster on GPU; "
+                   "params, optimiser and heads stay float32)"),
     "videos": (int, "eval points that write a wrist-camera GIF"),
 }
 
@@ -212,6 +215,7 @@ def _validate(cfg: RunConfig) -> None:
         validate.nonnegative_int(name, getattr(cfg, name))
     validate.num_envs(cfg.num_envs, 1 if ndev == 1 or cfg.num_seeds % ndev == 0 else ndev)
     validate.choice("conv_impl", cfg.conv_impl, ("xla", "im2col"))
+    validate.choice("conv_dtype", cfg.conv_dtype, ("float32", "bfloat16"))
     validate.int_range("image_size", cfg.image_size, 8, 512)
     if cfg.action_repeat is not None:
         validate.positive_int("action_repeat", cfg.action_repeat)
@@ -241,7 +245,8 @@ def _agent_config(cfg: RunConfig):
     from s2p_jax.agents.common import DrQV2Config
     return DrQV2Config(batch_size=cfg.batch_size, utd=cfg.utd, channels=tuple(cfg.channels),
                        feature_dim=cfg.feature_dim, hidden_dims=tuple(cfg.hidden_dims),
-                       conv_impl=cfg.conv_impl, num_expl_frames=cfg.num_expl_frames)
+                       conv_impl=cfg.conv_impl, conv_dtype=cfg.conv_dtype,
+                       num_expl_frames=cfg.num_expl_frames)
 
 
 def _spec(cfg: RunConfig, scheme):

@@ -1,0 +1,119 @@
+"""Run several `experiments.run` trainings on the device machine and pack their results.
+
+    python tools/gpu_runs.py --out $OUT --tag trapezoid --commit HASH -- \
+        "--task=trapezoid --method=s2p_drqv2 --num_seeds=3" \
+        "--task=trapezoid --method=drqv2 --num_seeds=3"
+
+Each quoted argument is one run (flags for experiments.run). Runs start at
+once as separate processes (their compiles overlap on the CPU cores; their
+GPU work shares the one GPU, so each run's wall-clock includes waiting for
+the others: `run.json` records how many ran together). Per run, the small
+files (config.json, metrics.jsonl, the last eval GIF, the log tail and
+run.json with the exact command, commit, device, date and wall-clock) go
+into OUT/TAG.tar.gz, which unpacks as results/<date>_<task>_<method>_...
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tarfile
+import time
+
+
+def _device() -> str:
+    try:
+        return subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"],
+                              capture_output=True, text=True, timeout=30).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _flag(args: list[str], name: str, default: str) -> str:
+    for a in args:
+        if a.startswith(f"--{name}="):
+            return a.split("=", 1)[1]
+    return default
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="gpu_runs", description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True)
+    p.add_argument("--tag", required=True)
+    p.add_argument("--commit", default="unknown")
+    p.add_argument("--root", default="/tmp/runs")
+    p.add_argument("--timeout", type=float, default=560.0, help="seconds before runs are sent SIGTERM")
+    p.add_argument("runs", nargs="+")
+    a = p.parse_args(argv)
+    date = datetime.date.today().isoformat()
+    device = _device()
+    procs = []
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
+    for spec in a.runs:
+        args = shlex.split(spec)
+        name = "_".join([date, _flag(args, "task", "trapezoid"), _flag(args, "method", "s2p_drqv2"),
+                         f"s{_flag(args, 'seed', '0')}x{_flag(args, 'num_seeds', '1')}"])
+        logdir = os.path.join(a.root, name)
+        cmd = [sys.executable, "-m", "experiments.run", *args, f"--logdir={logdir}", "--no_progress"]
+        os.makedirs(a.root, exist_ok=True)
+        log = open(os.path.join(a.root, name + ".log"), "w")
+        procs.append((name, logdir, args, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                                           env=env), time.time(), log))
+    deadline = time.time() + a.timeout
+    walls = {}
+    while len(walls) < len(procs):
+        for name, _, _, proc, t0, _ in procs:
+            if name not in walls and proc.poll() is not None:
+                walls[name] = time.time() - t0
+        if time.time() > deadline:
+            for name, _, _, proc, _, _ in procs:
+                if proc.poll() is None:
+                    proc.terminate()       # run.py checkpoints and exits 128+15
+            deadline = float("inf")
+        time.sleep(1.0)
+    tar_path = os.path.join(a.out, f"{a.tag}.tar.gz")
+    with tarfile.open(tar_path, "w:gz") as tar:
+        for name, logdir, args, proc, t0, log in procs:
+            log.close()
+            info = {"command": "python -m experiments.run " + " ".join(args),
+                    "commit": a.commit, "device": device, "date": date,
+                    "wall_seconds": round(walls[name], 1), "returncode": proc.returncode,
+                    "concurrent_runs": len(procs)}
+            with open(os.path.join(logdir, "run.json") if os.path.isdir(logdir) else os.devnull, "w") as fh:
+                json.dump(info, fh, indent=1)
+            with open(os.path.join(a.root, name + ".log")) as fh:
+                tail = fh.readlines()[-60:]
+            print(f"== {name}: rc {proc.returncode}, {walls[name]:.0f} s; {info['command']}")
+            print("".join(tail[-8:]), end="")
+            if not os.path.isdir(logdir):
+                continue
+            with open(os.path.join(logdir, "log_tail.txt"), "w") as fh:
+                fh.writelines(tail)
+            for f in ("config.json", "metrics.jsonl", "run.json", "log_tail.txt"):
+                if os.path.exists(os.path.join(logdir, f)):
+                    tar.add(os.path.join(logdir, f), arcname=f"{name}/{f}")
+            vids = sorted(os.listdir(os.path.join(logdir, "videos"))) if os.path.isdir(
+                os.path.join(logdir, "videos")) else []
+            if vids:
+                tar.add(os.path.join(logdir, "videos", vids[-1]), arcname=f"{name}/{vids[-1]}")
+            _print_curve(os.path.join(logdir, "metrics.jsonl"))
+
+
+def _print_curve(path: str) -> None:
+    if not os.path.exists(path):
+        return
+    by_frames: dict[int, list[float]] = {}
+    for line in open(path):
+        m = json.loads(line)
+        if m.get("eval_success") is not None:
+            by_frames.setdefault(m["frames"], []).append(m["eval_success"])
+    pts = [f"{f / 1000:.1f}K:{sum(v) / len(v):.2f}" for f, v in sorted(by_frames.items())]
+    print("   eval success (mean over seeds): " + " ".join(pts))
+
+
+if __name__ == "__main__":
+    main()
