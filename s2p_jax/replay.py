@@ -137,7 +137,7 @@ def gather(state: ReplayState, e, t, nstep: int, gamma: float) -> Batch:
 
 
 def valid_starts(state: ReplayState, nstep: int) -> jnp.ndarray:
-    """(E, C) mask of valid start slots, indexed by ring slot (O(E*C); tests, checks)."""
+    """(E, C) mask of valid start slots, indexed by ring slot (O(E*C); the sampler's CDF)."""
     cfg = state.cfg
     slots = jnp.arange(cfg.capacity_per_env)
     # absolute index held by each ring slot (the latest write to it)
@@ -147,44 +147,39 @@ def valid_starts(state: ReplayState, nstep: int) -> jnp.ndarray:
     return v
 
 
-def sample_indices(state: ReplayState, rng: jax.Array, batch_size: int, nstep: int,
-                   max_rounds: int = 1000):
-    """Uniform (env, absolute slot) pairs over valid starts, by rejection.
+def start_cdf(state: ReplayState, nstep: int) -> jnp.ndarray:
+    """Running count of valid start slots over the flattened (E, C) ring, int32.
 
-    Each batch position keeps drawing until it hits a valid start, so the
-    accepted draws are i.i.d. uniform over valid starts. The caller must make
-    sure some start is valid (train only after the seed frames); otherwise the
-    loop gives up after max_rounds and returns invalid indices.
+    It depends only on the buffer, so `update_many` computes it once per
+    vector step and every update of the UTD scan reuses it.
     """
-    oldest = _oldest(state)
+    return jnp.cumsum(valid_starts(state, nstep).reshape(-1).astype(jnp.int32))
 
-    def draw(key):
-        ke, kt = jax.random.split(key)
-        e = jax.random.randint(ke, (batch_size,), 0, state.cfg.num_envs)
-        t = jax.random.randint(kt, (batch_size,), oldest, jnp.maximum(state.pos, 1))
-        v, _ = jax.vmap(lambda ee, tt: _window(state, ee, tt, nstep))(e, t)
-        return e, t, v
 
-    def cond(c):
-        return (~c[2].all()) & (c[4] < max_rounds)
+def sample_indices(state: ReplayState, rng: jax.Array, batch_size: int, nstep: int,
+                   cdf: jnp.ndarray | None = None):
+    """Uniform (env, absolute slot) pairs over valid starts, exactly.
 
-    def body(c):
-        e, t, ok, key, n = c
-        key, sub = jax.random.split(key)
-        e2, t2, v2 = draw(sub)
-        take = ~ok & v2
-        return (jnp.where(take, e2, e), jnp.where(take, t2, t), ok | v2, key, n + 1)
-
-    rng, sub = jax.random.split(rng)
-    e, t, ok = draw(sub)
-    e, t, ok, _, _ = jax.lax.while_loop(cond, body, (e, t, ok, rng, jnp.int32(0)))
-    return e, t
+    Inverse CDF over the valid-start mask: draw u uniform in [0, #valid) and
+    take the slot where the running count passes u. No rejection loop, so no
+    data-dependent while loop (a host round trip per iteration on GPU). The
+    caller must make sure some start is valid (train only after the seed
+    frames); with none valid every draw is slot 0 of env 0.
+    """
+    cfg = state.cfg
+    cdf = start_cdf(state, nstep) if cdf is None else cdf
+    u = jax.random.randint(rng, (batch_size,), 0, jnp.maximum(cdf[-1], 1))
+    idx = jnp.minimum(jnp.searchsorted(cdf, u, side="right", method="scan_unrolled"), cdf.size - 1)
+    e, slot = idx // cfg.capacity_per_env, idx % cfg.capacity_per_env
+    # absolute decision index held by the slot (its latest write)
+    t = slot + ((state.pos - 1 - slot) // cfg.capacity_per_env) * cfg.capacity_per_env
+    return e.astype(jnp.int32), t.astype(jnp.int32)
 
 
 def sample(state: ReplayState, rng: jax.Array, batch_size: int, nstep: int,
-           gamma: float) -> Batch:
+           gamma: float, cdf: jnp.ndarray | None = None) -> Batch:
     """A batch of n-step transitions, uniform over valid start slots."""
-    e, t = sample_indices(state, rng, batch_size, nstep)
+    e, t = sample_indices(state, rng, batch_size, nstep, cdf)
     return gather(state, e, t, nstep, gamma)
 
 

@@ -272,10 +272,11 @@ def update_many(state: AgentState, replay: replay_lib.ReplayState, rng, step,
                 num_updates: int):
     """lax.scan of (sample -> update) num_updates times; metrics averaged."""
     c = state.spec.config
+    cdf = replay_lib.start_cdf(replay, c.nstep)      # the buffer is fixed during the scan
 
     def body(s, key):
         k_s, k_u = jax.random.split(key)
-        batch = replay_lib.sample(replay, k_s, c.batch_size, c.nstep, c.gamma)
+        batch = replay_lib.sample(replay, k_s, c.batch_size, c.nstep, c.gamma, cdf)
         return update(s, batch, k_u, step)
 
     state, metrics = jax.lax.scan(body, state, jax.random.split(rng, num_updates))
