@@ -82,17 +82,17 @@ def _replay(spec, num_envs=2, slots=64, seed=0):
 
 def bench_one(agent: str, conv_dtype: str, conv_impl: str, batch: int, res: int,
               updates: int, repeats: int, precision: str = "default",
-              profile_dir: str | None = None) -> dict:
+              profile_dir: str | None = None, flops: bool = True) -> dict:
     """Time one config; `precision` is jax_default_matmul_precision for f32
     convs and dots ('default' = the backend's choice, TF32 on recent GPUs)."""
     if precision == "default":
-        return _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, profile_dir)
+        return _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, profile_dir, flops)
     with jax.default_matmul_precision(precision):
-        r = _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, profile_dir)
+        r = _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, profile_dir, flops)
     return r
 
 
-def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, profile_dir):
+def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, profile_dir, flops):
     cfg = dataclasses.replace(common.DrQV2Config(), batch_size=batch, conv_dtype=conv_dtype,
                               conv_impl=conv_impl)
     spec = _spec(agent, res, cfg)
@@ -105,7 +105,7 @@ def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, profi
     compiled = many.lower(state, rb, jax.random.key(1), step, updates).compile()
     compile_s = time.perf_counter() - t0
 
-    flops = count_flops(spec, state, rb)
+    flops = count_flops(spec, state, rb) if flops else float("nan")
 
     state, m = compiled(state, rb, jax.random.key(4), step)       # warm-up
     jax.block_until_ready((state, m))
@@ -140,6 +140,8 @@ def main(argv=None):
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="trace one extra scan per config into DIR/<agent>_<conv>_<precision> "
                         "and print where the device time goes")
+    p.add_argument("--no_flops", action="store_true",
+                   help="skip the FLOP count (an XLA:CPU compile per config)")
     p.add_argument("--quick", action="store_true", help="2 updates x 1 repeat (CPU smoke run)")
     a = p.parse_args(argv)
     if a.quick:
@@ -158,7 +160,8 @@ def main(argv=None):
         for dt in a.conv_dtype.split(","):
             for prec in a.precision.split(","):
                 pdir = os.path.join(a.profile, f"{agent}_{dt}_{prec}") if a.profile else None
-                r = bench_one(agent, dt, impl, a.batch, a.res, a.updates, a.repeats, prec, pdir)
+                r = bench_one(agent, dt, impl, a.batch, a.res, a.updates, a.repeats, prec, pdir,
+                              not a.no_flops)
                 r["precision"] = prec
                 rows.append(r)
                 print(f"{r['agent']:6} {r['conv_dtype']:9} {r['conv_impl']:6} {prec:13} {r['ms']:9.2f} "
