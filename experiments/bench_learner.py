@@ -2,7 +2,7 @@
 
     python -m experiments.bench_learner                # GPU: batch 256, 96x96, 50 updates
     python -m experiments.bench_learner --quick        # CPU smoke run
-    python -m experiments.bench_learner --conv_dtype float32,bfloat16
+    python -m experiments.bench_learner --conv_dtype float32,bfloat16 --conv_impl xla,xla_s2d
     python -m experiments.bench_learner --precision default,float32 --profile /tmp/prof
 
 Times `update_many` (sample -> augment -> critic -> actor -> Polyak, in one
@@ -129,7 +129,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(prog="bench_learner", description=__doc__.splitlines()[0])
     p.add_argument("--agents", default="s2p,drqv2")
     p.add_argument("--conv_dtype", default="float32", help="comma list: float32,bfloat16")
-    p.add_argument("--conv_impl", default="auto", help="xla | im2col | auto (im2col on CPU)")
+    p.add_argument("--conv_impl", default="auto",
+                   help="comma list: xla | xla_s2d | im2col | auto (im2col on CPU, else xla)")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--res", type=int, default=96)
     p.add_argument("--updates", type=int, default=50)
@@ -146,31 +147,32 @@ def main(argv=None):
     a = p.parse_args(argv)
     if a.quick:
         a.updates, a.repeats = 2, 1
-    impl = a.conv_impl
-    if impl == "auto":
-        impl = "im2col" if jax.default_backend() == "cpu" else "xla"
+    impls = [("im2col" if jax.default_backend() == "cpu" else "xla") if i == "auto" else i
+             for i in a.conv_impl.split(",")]
     dev = jax.devices()[0]
     print(f"# jax {jax.__version__} on {dev.platform}:{getattr(dev, 'device_kind', '?')}, "
           f"batch {a.batch}, {a.res}x{a.res}, {a.updates} updates/scan, median of {a.repeats}")
-    hdr = f"{'agent':6} {'conv':9} {'impl':6} {'precision':13} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
+    hdr = f"{'agent':6} {'conv':9} {'impl':7} {'precision':13} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
     print(hdr)
     print("-" * len(hdr))
     rows = []
     for agent in a.agents.split(","):
-        for dt in a.conv_dtype.split(","):
-            for prec in a.precision.split(","):
-                pdir = os.path.join(a.profile, f"{agent}_{dt}_{prec}") if a.profile else None
-                r = bench_one(agent, dt, impl, a.batch, a.res, a.updates, a.repeats, prec, pdir,
-                              not a.no_flops)
-                r["precision"] = prec
-                rows.append(r)
-                print(f"{r['agent']:6} {r['conv_dtype']:9} {r['conv_impl']:6} {prec:13} {r['ms']:9.2f} "
-                      f"{r['gflop']:10.2f} {r['tflops']:8.3f} {r['compile_s']:9.1f}"
-                      + ("" if r["finite"] else "  (non-finite loss!)"), flush=True)
-                if pdir:
-                    lines = profile_trace.summarise(pdir, top=40)
-                    with open(pdir + ".txt", "w") as f:
-                        f.write("\n".join(lines) + "\n")
+        for impl in impls:
+            for dt in a.conv_dtype.split(","):
+                for prec in a.precision.split(","):
+                    pdir = (os.path.join(a.profile, f"{agent}_{impl}_{dt}_{prec}")
+                            if a.profile else None)
+                    r = bench_one(agent, dt, impl, a.batch, a.res, a.updates, a.repeats, prec,
+                                  pdir, not a.no_flops)
+                    r["precision"] = prec
+                    rows.append(r)
+                    print(f"{r['agent']:6} {r['conv_dtype']:9} {r['conv_impl']:7} {prec:13} "
+                          f"{r['ms']:9.2f} {r['gflop']:10.2f} {r['tflops']:8.3f} {r['compile_s']:9.1f}"
+                          + ("" if r["finite"] else "  (non-finite loss!)"), flush=True)
+                    if pdir:
+                        lines = profile_trace.summarise(pdir, top=40)
+                        with open(pdir + ".txt", "w") as f:
+                            f.write("\n".join(lines) + "\n")
     return rows
 
 

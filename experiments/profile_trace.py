@@ -42,6 +42,7 @@ def summarise(trace_dir: str, top: int = 30, group: bool = True) -> list[str]:
         elif e.get("ph") == "M" and e.get("name") == "thread_name":
             thread[(e["pid"], e["tid"])] = e["args"]["name"]
     per = collections.defaultdict(lambda: collections.defaultdict(lambda: [0.0, 0]))
+    hlo = collections.defaultdict(lambda: collections.defaultdict(float))  # name -> hlo op -> time
     for e in events:
         if e.get("ph") != "X" or "dur" not in e:
             continue
@@ -52,12 +53,18 @@ def summarise(trace_dir: str, top: int = 30, group: bool = True) -> list[str]:
         n = _short(e["name"]) if group else e["name"]
         per[key][n][0] += e["dur"]
         per[key][n][1] += 1
+        args = e.get("args") or {}
+        op = args.get("hlo_op") or args.get("long_name") or args.get("tf_op")
+        if op:
+            hlo[n][str(op)[:120]] += e["dur"]
     lines = []
     for (pname, tname), d in sorted(per.items(), key=lambda kv: -sum(v[0] for v in kv[1].values())):
         total = sum(v[0] for v in d.values())
         lines.append(f"== {pname} / {tname}: {total / 1e3:.2f} ms in {sum(v[1] for v in d.values())} events")
         for n, (t, c) in sorted(d.items(), key=lambda kv: -kv[1][0])[:top]:
             lines.append(f"  {t / 1e3:9.3f} ms {100 * t / max(total, 1e-9):5.1f}% x{c:<6d} {n}")
+            for op, t_op in sorted(hlo[n].items(), key=lambda kv: -kv[1])[:4]:
+                lines.append(f"  {'':9}    {t_op / 1e3:9.3f} ms  <- {op}")
     return lines
 
 

@@ -113,7 +113,7 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "max_episode_steps": (int, "env steps per episode"),
     "image_size": (int, "wrist-camera image side in pixels"),
     "feature_dim": (int, "actor/critic trunk width"),
-    "conv_impl": (str, "encoder conv: xla (GPU) or im2col (fast in lax.scan on CPU)"),
+    "conv_impl": (str, "encoder conv: xla (cuDNN), xla_s2d (first layer space-to-depth; GPU) or im2col (fast in lax.scan on CPU)"),
     "conv_dtype": (str, "encoder conv compute dtype: float32 (the paper) or bfloat16 (faster on GPU; "
                    "params, optimiser and heads stay float32)"),
     "videos": (int, "eval points that write a wrist-camera GIF"),
@@ -214,7 +214,7 @@ def _validate(cfg: RunConfig) -> None:
     for name in ("warmup_frames", "num_expl_frames", "videos"):
         validate.nonnegative_int(name, getattr(cfg, name))
     validate.num_envs(cfg.num_envs, 1 if ndev == 1 or cfg.num_seeds % ndev == 0 else ndev)
-    validate.choice("conv_impl", cfg.conv_impl, ("xla", "im2col"))
+    validate.choice("conv_impl", cfg.conv_impl, ("xla", "xla_s2d", "im2col"))
     validate.choice("conv_dtype", cfg.conv_dtype, ("float32", "bfloat16"))
     validate.int_range("image_size", cfg.image_size, 8, 512)
     if cfg.action_repeat is not None:
