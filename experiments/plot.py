@@ -22,16 +22,19 @@ COLORS = {"s2p_drqv2": "tab:red", "drqv2": "tab:blue", "s2p_sac": "tab:green", "
           "svea": "tab:purple"}
 
 
-def load_run(run_dir: str):
-    """(config['run'], {seed: (frames, success)}) from the eval lines of one run."""
+METRICS = {"eval_success": "success rate (%)", "eval_return": "eval return"}
+
+
+def load_run(run_dir: str, metric: str = "eval_success"):
+    """(config['run'], {seed: (frames, metric)}) from the eval lines of one run."""
     with open(os.path.join(run_dir, "config.json")) as fh:
         cfg = json.load(fh)["run"]
     curves = collections.defaultdict(dict)
     with open(os.path.join(run_dir, "metrics.jsonl")) as fh:
         for line in fh:
             x = json.loads(line)
-            if x.get("eval_success") is not None:
-                curves[x["seed"]][x["frames"]] = x["eval_success"]
+            if x.get(metric) is not None:
+                curves[x["seed"]][x["frames"]] = x[metric]
     return cfg, {s: (np.array(sorted(c)), np.array([c[k] for k in sorted(c)])) for s, c in curves.items()}
 
 
@@ -52,7 +55,7 @@ def aggregate(curves: dict):
     return grid, ys.mean(0), ys.std(0), len(curves)
 
 
-def plot(run_dirs, out: str, title: str | None = None) -> str:
+def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_success") -> str:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -60,7 +63,7 @@ def plot(run_dirs, out: str, title: str | None = None) -> str:
     groups = collections.defaultdict(dict)             # task -> label -> {seed: curve}
     methods = {}
     for d in run_dirs:
-        cfg, curves = load_run(d)
+        cfg, curves = load_run(d, metric)
         task = cfg["task"] + (" (force)" if cfg.get("force_penalty") else "")
         label = method_label(cfg)
         methods[label] = cfg["method"]
@@ -76,18 +79,22 @@ def plot(run_dirs, out: str, title: str | None = None) -> str:
                 continue
             x, mean, std, n = aggregate(curves)
             c = COLORS.get(methods[label])
-            ax.plot(x / 1e3, 100 * mean, color=c, label=f"{label} (n={n})", lw=1.6)
-            ax.fill_between(x / 1e3, 100 * np.clip(mean - std, 0, 1), 100 * np.clip(mean + std, 0, 1),
-                            color=c, alpha=0.2, lw=0)
+            if metric == "eval_success":
+                lo, hi, k = np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), 100
+            else:
+                lo, hi, k = mean - std, mean + std, 1
+            ax.plot(x / 1e3, k * mean, color=c, label=f"{label} (n={n})", lw=1.6)
+            ax.fill_between(x / 1e3, k * lo, k * hi, color=c, alpha=0.2, lw=0)
             fmax = max(fmax, x.max())
         if fmax:
             ax.axvline(fmax / 2e3, color="gray", ls="--", lw=1)
         ax.set_title(task.replace("_", "-"))
-        ax.set_ylim(-2, 102)
+        if metric == "eval_success":
+            ax.set_ylim(-2, 102)
         ax.set_xlabel("frames (x1e3)")
         ax.grid(alpha=0.3)
     for ax in axes[:, 0]:
-        ax.set_ylabel("success rate (%)")
+        ax.set_ylabel(METRICS[metric])
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
     handles, labels = axes.flat[0].get_legend_handles_labels()
@@ -105,11 +112,13 @@ def main(argv=None):
     p.add_argument("run_dirs", nargs="+", help="experiments.run directories")
     p.add_argument("--out", default="success_curves.png", help="output image [default: success_curves.png]")
     p.add_argument("--title", default=None, help="figure title")
+    p.add_argument("--metric", default="eval_success", choices=sorted(METRICS),
+                   help="curve to draw [default: eval_success]")
     args = p.parse_args(argv)
     for d in args.run_dirs:
         if not os.path.isfile(os.path.join(d, "metrics.jsonl")):
             raise SystemExit(f"error: {d} is not a run directory (no metrics.jsonl)")
-    print(plot(args.run_dirs, args.out, args.title))
+    print(plot(args.run_dirs, args.out, args.title, args.metric))
 
 
 if __name__ == "__main__":

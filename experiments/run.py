@@ -303,7 +303,8 @@ def build(cfg: RunConfig) -> Built:
         auto_reset=senv.auto_reset, success=lambda st: st.env.metrics["success"],
         action_dims=scheme.action_dims, obs_shape=(scheme.frame_stack, cfg.image_size, cfg.image_size, 3),
         frames_per_decision=scheme.env_steps_per_decision,
-        decisions_per_episode=senv.decisions_per_episode)
+        decisions_per_episode=senv.decisions_per_episode,
+        step_any=senv.step_any if senv.uniform else None)
     spec = _spec(cfg, scheme)
     fpd = scheme.env_steps_per_decision
     tcfg = train.TrainConfig(num_envs=cfg.num_envs, num_seeds=cfg.num_seeds,

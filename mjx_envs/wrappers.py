@@ -137,24 +137,54 @@ class SchemeEnv:
 
     def step_stream(self, state: SchemeState, stream: int, action: jax.Array) -> SchemeState:
         """Execute primitive `stream` (static) with the policy's action; push the new frame."""
-        prim = self.scheme.streams[stream]
+        return self._execute(state, self._commands(stream, action))
 
-        def repeat_once(carry, _):
+    @property
+    def uniform(self) -> bool:
+        """Every primitive runs the same number of env steps (step_any works)."""
+        return len({p.env_steps for p in self.scheme.streams}) == 1
+
+    def step_any(self, state: SchemeState, stream: jax.Array, action: jax.Array) -> SchemeState:
+        """step_stream with a traced stream index; `action` is padded to the widest stream.
+
+        The commands of every stream are built and the one of `stream` is
+        picked, so the physics is compiled once for all primitives (the
+        training loop scans over streams). Needs a uniform scheme.
+        """
+        if not self.uniform:
+            raise ValueError(f"scheme {self.scheme.name!r}: primitives run different numbers of env "
+                             f"steps ({[p.env_steps for p in self.scheme.streams]}); use step_stream")
+        cmds = jnp.stack([self._commands(s, action[:len(p.dims)])
+                          for s, p in enumerate(self.scheme.streams)])
+        return self._execute(state, cmds[stream])
+
+    def _commands(self, stream: int, action: jax.Array) -> jax.Array:
+        """(env_steps, 4) commands of one primitive: its sub-steps, `repeat` times over."""
+        prim = self.scheme.streams[stream]
+        subs = jnp.stack([self.command(stream, action, sub) for sub in prim.sub_steps])
+        return jnp.tile(subs, (prim.repeat, 1))
+
+    def _execute(self, state: SchemeState, cmds: jax.Array) -> SchemeState:
+        """Run the env steps `cmds` (n, 4) in order, stopping at the episode's end.
+
+        One lax.scan over all sub-steps and repeats: one compiled copy of the
+        physics whatever the primitive.
+        """
+        def one(carry, cmd):
             env_state, done, reward, executed, frames = carry
-            for sub in prim.sub_steps:  # a planned sequence is unrolled; repeats are scanned
-                nxt = self.env.step(env_state, self.command(stream, action, sub))
-                env_state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), env_state, nxt)
-                reward = reward + jnp.where(done, 0.0, nxt.reward)
-                executed = executed | ~done
-                frames = frames + (~done).astype(jnp.int32)
-                done = done | nxt.done
+            nxt = self.env.step(env_state, cmd)
+            env_state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), env_state, nxt)
+            reward = reward + jnp.where(done, 0.0, nxt.reward)
+            executed = executed | ~done
+            frames = frames + (~done).astype(jnp.int32)
+            done = done | nxt.done
             return (env_state, done, reward, executed, frames), None
 
         carry = (state.env, state.done, jnp.zeros(()), jnp.zeros((), bool), state.frames)
-        if prim.repeat == 1:
-            carry, _ = repeat_once(carry, None)
-        else:  # one compiled copy of the physics however many repeats
-            carry, _ = jax.lax.scan(repeat_once, carry, None, length=prim.repeat)
+        if cmds.shape[0] == 1:
+            carry, _ = one(carry, cmds[0])
+        else:
+            carry, _ = jax.lax.scan(one, carry, cmds)
         env_state, done, reward, executed, frames = carry
         reward = jnp.where(executed, reward, state.reward)
         return state.replace(env=env_state, obs=_push(state.obs, env_state.obs), reward=reward,

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from functools import partial
 from typing import Any, Callable
 
 import jax
@@ -51,6 +50,10 @@ class EnvFns:
     obs_shape: tuple           # one stream's frame stack (S, H, W, 3)
     frames_per_decision: int   # env steps of one decision (S2P: 2, DrQ-v2 AR 2: 2)
     decisions_per_episode: int
+    # Optional (state, stream (traced int32), action padded to max(action_dims)) -> state:
+    # one compiled env step for every stream (the loop scans over streams). Without
+    # it the loop switches over step_stream, which compiles one copy per stream.
+    step_any: Callable | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,10 +123,38 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
     v_reset = jax.vmap(env.reset)
     v_auto_reset = jax.vmap(env.auto_reset)
     v_success = jax.vmap(env.success)
-    v_step = [jax.vmap(partial(env.step_stream, stream=s)) for s in range(f)]
+    a_max = max(env.action_dims)
 
-    def _step(s, state, action):
-        return v_step[s](state, action=action)
+    def _switch_step(state, stream, action):
+        branches = [lambda st, a, s=s: env.step_stream(st, s, a[:env.action_dims[s]]) for s in range(f)]
+        return jax.lax.switch(stream, branches, state, action)
+
+    v_step_any = jax.vmap(env.step_any or _switch_step, in_axes=(0, None, 0))
+
+    def play_streams(e, act, keys):
+        """Every stream in order: its policy acts on e.obs, the env executes it.
+
+        act(stream, obs, key) -> (N, action_dims[stream]). A lax.scan over the
+        streams with one env-step call site, so the physics compiles once; each
+        scan step evaluates every stream's policy and keeps the current one's
+        (a policy forward is cheap next to the physics). Returns the env state,
+        the newest frame before each stream (F, N, H, W, 3), the padded actions
+        (F, N, A_max) and the newest frame after each stream (F, N, H, W, 3).
+        """
+        def body(e, xs):
+            stream, key = xs
+            acts = jnp.stack([jnp.pad(act(s, e.obs, key), ((0, 0), (0, a_max - env.action_dims[s])))
+                              for s in range(f)])
+            a = acts[0] if f == 1 else acts[stream]
+            before = e.obs[:, -1]
+            e = v_step_any(e, stream, a)
+            return e, (before, a, e.obs[:, -1])
+
+        if f == 1:
+            e, out = body(e, (jnp.int32(0), keys[0]))
+            return (e, *(x[None] for x in out))
+        e, (before, acts, after) = jax.lax.scan(body, e, (jnp.arange(f, dtype=jnp.int32), keys))
+        return e, before, acts, after
 
     # ---------------------------------------------------------------- init
 
@@ -146,16 +177,12 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
         rng, k_act, k_upd = jax.random.split(s.rng, 3)
         start = s.env
         last = start.done                     # already done: store the terminal obs, then reset
-        e, newest, actions = start, [], []
-        for stream, key in enumerate(jax.random.split(k_act, f)):
-            newest.append(e.obs[:, -1])
-            a = agent.act(s.agent, e.obs, stream, key, s.frames, True)
-            actions.append(a)
-            e = _step(stream, e, a)
-        action = jnp.concatenate(actions, -1)
+        act = lambda stream, obs, key: agent.act(s.agent, obs, stream, key, s.frames, True)
+        e, newest, acts, _ = play_streams(start, act, jax.random.split(k_act, f))
+        action = jnp.concatenate([acts[i, :, :d] for i, d in enumerate(env.action_dims)], -1)
         ended = e.done & ~last
         success = ended & v_success(e)
-        frames_new = jnp.stack(newest, 1)                                    # (N, F, H, W, 3)
+        frames_new = jnp.moveaxis(newest, 0, 1)                              # (N, F, H, W, 3)
         frames_term = jnp.repeat(start.obs[:, -1:], f, axis=1)
         slot = dict(
             frames=_where(last, frames_term, frames_new),
@@ -228,14 +255,11 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
         def decision(carry, _):
             e, ret, succ = carry
             alive = ~e.done
-            shots = []
-            for stream in range(f):
-                a = agent.act(agent_state, e.obs, stream, key, jnp.int32(2**30), False)
-                e = _step(stream, e, a)
-                shots.append(e.obs[0, -1])
+            act = lambda stream, obs, k: agent.act(agent_state, obs, stream, k, jnp.int32(2**30), False)
+            e, _, _, after = play_streams(e, act, jnp.stack([key] * f))
             ret = ret + jnp.where(alive, e.reward, 0.0)
             succ = succ | (alive & e.done & v_success(e))
-            return (e, ret, succ), jnp.stack(shots)
+            return (e, ret, succ), after[:, 0]
 
         first = e.obs[0, -1]
         (e, ret, succ), shots = jax.lax.scan(decision, (e, z, z.astype(bool)), None,

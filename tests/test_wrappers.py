@@ -46,6 +46,25 @@ def test_s2p_streams_share_one_frame_timeline_and_reset_fills_stack():
     ins = jax.jit(lambda s: senv.step_stream(s, 1, jnp.array([-1.0])))(loc)
     np.testing.assert_array_equal(np.asarray(ins.obs)[:2], o_ins[1:])
     assert int(ins.frames) == 2 and not bool(ins.first)
+    # step_any (traced stream, padded action; one physics copy) is the same step;
+    # the padding of the 1-D insertion action is ignored.
+    step_any = jax.jit(senv.step_any)
+    loc2 = step_any(state, jnp.int32(0), jnp.array([1.0, 0.0, -1.0, 0.0]))
+    ins2 = step_any(loc2, jnp.int32(1), jnp.array([-1.0, 0.9, 0.9, 0.9]))
+    for a, b in ((loc, loc2), (ins, ins2)):
+        np.testing.assert_allclose(np.asarray(b.env.data.qpos), np.asarray(a.env.data.qpos), atol=1e-5)
+        assert np.abs(np.asarray(b.obs, float) - np.asarray(a.obs, float)).mean() < 0.5
+        assert int(b.frames) == int(a.frames)
+
+
+def test_step_any_needs_primitives_of_equal_length():
+    env = make_env()
+    uneven = wrappers.Scheme("uneven", (wrappers.Primitive(wrappers.ALL, repeat=3),
+                                        wrappers.Primitive(wrappers.Z)))
+    senv = wrappers.SchemeEnv(env, uneven)
+    assert not senv.uniform and wrappers.SchemeEnv(env, wrappers.make_scheme("s2p")).uniform
+    with pytest.raises(ValueError, match="different numbers of env steps"):
+        senv.step_any(senv.reset(jax.random.PRNGKey(0)), jnp.int32(0), jnp.zeros(4))
 
 
 def test_done_episode_is_frozen_until_auto_reset():
