@@ -2,7 +2,7 @@
 
     python -m experiments.bench_learner                # GPU: batch 256, 96x96, 50 updates
     python -m experiments.bench_learner --quick        # CPU smoke run
-    python -m experiments.bench_learner --conv_dtype float32,bfloat16 --conv_impl xla,xla_s2d
+    python -m experiments.bench_learner --conv_dtype float32,bfloat16
     python -m experiments.bench_learner --precision default,float32 --profile /tmp/prof
 
 Times `update_many` (sample -> augment -> critic -> actor -> Polyak, in one
@@ -130,7 +130,7 @@ def main(argv=None):
     p.add_argument("--agents", default="s2p,drqv2")
     p.add_argument("--conv_dtype", default="float32", help="comma list: float32,bfloat16")
     p.add_argument("--conv_impl", default="auto",
-                   help="comma list: xla | xla_s2d | im2col | auto (im2col on CPU, else xla)")
+                   help="comma list: xla | im2col | auto (im2col on CPU, else xla)")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--res", type=int, default=96)
     p.add_argument("--updates", type=int, default=50)

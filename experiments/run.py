@@ -22,6 +22,7 @@ import time
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from experiments import presets, validate
@@ -113,7 +114,7 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "max_episode_steps": (int, "env steps per episode"),
     "image_size": (int, "wrist-camera image side in pixels"),
     "feature_dim": (int, "actor/critic trunk width"),
-    "conv_impl": (str, "encoder conv: xla (cuDNN), xla_s2d (first layer space-to-depth; GPU) or im2col (fast in lax.scan on CPU)"),
+    "conv_impl": (str, "encoder conv: xla (GPU) or im2col (fast in lax.scan on CPU)"),
     "conv_dtype": (str, "encoder conv compute dtype: float32 (the paper) or bfloat16 (faster on GPU; "
                    "params, optimiser and heads stay float32)"),
     "videos": (int, "eval points that write a wrist-camera GIF"),
@@ -214,7 +215,7 @@ def _validate(cfg: RunConfig) -> None:
     for name in ("warmup_frames", "num_expl_frames", "videos"):
         validate.nonnegative_int(name, getattr(cfg, name))
     validate.num_envs(cfg.num_envs, 1 if ndev == 1 or cfg.num_seeds % ndev == 0 else ndev)
-    validate.choice("conv_impl", cfg.conv_impl, ("xla", "xla_s2d", "im2col"))
+    validate.choice("conv_impl", cfg.conv_impl, ("xla", "im2col"))
     validate.choice("conv_dtype", cfg.conv_dtype, ("float32", "bfloat16"))
     validate.int_range("image_size", cfg.image_size, 8, 512)
     if cfg.action_repeat is not None:
@@ -304,7 +305,10 @@ def build(cfg: RunConfig) -> Built:
         action_dims=scheme.action_dims, obs_shape=(scheme.frame_stack, cfg.image_size, cfg.image_size, 3),
         frames_per_decision=scheme.env_steps_per_decision,
         decisions_per_episode=senv.decisions_per_episode,
-        step_any=senv.step_any if senv.uniform else None)
+        step_any=senv.step_any if senv.uniform else None,
+        diagnostics=lambda st: {"stage": st.env.metrics["stage"].astype(jnp.float32),
+                                "tip_to_hole_mm": 1e3 * st.env.metrics["ds1"],
+                                "orientation_err_deg": jnp.degrees(st.env.metrics["orientation_error"])})
     spec = _spec(cfg, scheme)
     fpd = scheme.env_steps_per_decision
     tcfg = train.TrainConfig(num_envs=cfg.num_envs, num_seeds=cfg.num_seeds,
@@ -477,6 +481,7 @@ def main(argv=None) -> str:
         m = evaluate(0)
         write([{"frames": 0, "env_frames": 0, "seed": s, "chunk": 0, "train_return": None,
                 "eval_success": _scalar(m["eval_success"][i]), "eval_return": _scalar(m["eval_return"][i]),
+                **{k: _scalar(v[i]) for k, v in m.items() if k not in ("eval_success", "eval_return")},
                 "fps": None, "wall_seconds": round(time.time() - t_start, 1)}
                for i, s in enumerate(seeds)])
         save(0)
@@ -504,6 +509,8 @@ def main(argv=None) -> str:
                         "train_episodes": int(m["train_episodes"][i]),
                         "eval_success": _scalar(ev["eval_success"][i]) if ev else None,
                         "eval_return": _scalar(ev["eval_return"][i]) if ev else None,
+                        **{k: _scalar(v[i]) for k, v in (ev or {}).items()
+                           if k not in ("eval_success", "eval_return")},
                         "fps": round(fps, 2), "chunk_seconds": round(dt, 3),
                         "wall_seconds": round(time.time() - t_start, 1)}
                 for k in ("train_reward", "updates", "critic_loss", "actor_loss", "critic_q",

@@ -29,10 +29,7 @@ class Conv3x3S2(nn.Module):
     impl "xla": lax.conv_general_dilated (cuDNN on GPU). impl "im2col": nine
     strided slices + one matmul; same function and params, but its gradient
     stays fast inside lax.scan on XLA:CPU, where the conv gradient is ~10x
-    slower inside a loop body than outside (measured, jax 0.10.2). impl
-    "s2d": space-to-depth, then a 2x2 stride-1 conv on 4*cin channels (same
-    function and params): for the first layer, whose 9 input channels put
-    cuDNN on slow generic kernels plus channel-padding passes on GPU.
+    slower inside a loop body than outside (measured, jax 0.10.2).
     """
 
     features: int
@@ -50,8 +47,6 @@ class Conv3x3S2(nn.Module):
             y = jax.lax.conv_general_dilated(
                 x, k, window_strides=(2, 2), padding=((1, 1), (1, 1)),
                 dimension_numbers=("NHWC", "HWIO", "NHWC"))
-        elif self.impl == "s2d":
-            y = _conv3x3s2_space_to_depth(x, k)
         elif self.impl == "im2col":
             h, w = x.shape[1], x.shape[2]
             ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
@@ -60,25 +55,8 @@ class Conv3x3S2(nn.Module):
                     for i in range(3) for j in range(3)]
             y = jnp.concatenate(cols, -1) @ k.reshape(9 * cin, self.features)
         else:
-            raise ValueError(f"conv_impl {self.impl!r}: use 'xla', 's2d' or 'im2col'")
+            raise ValueError(f"conv_impl {self.impl!r}: use 'xla' or 'im2col'")
         return y + b.astype(dtype)
-
-
-def _conv3x3s2_space_to_depth(x: jnp.ndarray, k: jnp.ndarray) -> jnp.ndarray:
-    """conv(x, k, 3x3, stride 2, pad 1) as a VALID 2x2 conv on 2x2 pixel blocks.
-
-    out[i, j] = sum_{u,v<3} xp[2i+u, 2j+v] k[u, v] with xp = pad(x, 1). Row 2i+u
-    is sub-row u%2 of block i + u//2, so with k zero-padded to 4x4 the kernel
-    of block offset (a, b) and sub-pixel (r, s) is k[2a+r, 2b+s].
-    """
-    b, h, w, c = x.shape
-    xp = jnp.pad(x, ((0, 0), (1, 1 + h % 2), (1, 1 + w % 2), (0, 0)))
-    hb, wb = xp.shape[1] // 2, xp.shape[2] // 2
-    xb = xp.reshape(b, hb, 2, wb, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, hb, wb, 4 * c)
-    kp = jnp.pad(k, ((0, 1), (0, 1), (0, 0), (0, 0)))                    # (4, 4, c, o)
-    kb = kp.reshape(2, 2, 2, 2, c, -1).transpose(0, 2, 1, 3, 4, 5).reshape(2, 2, 4 * c, -1)
-    return jax.lax.conv_general_dilated(xb, kb, window_strides=(1, 1), padding="VALID",
-                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
 class Encoder(nn.Module):
@@ -87,8 +65,7 @@ class Encoder(nn.Module):
     Frames are stacked to channels (S*3, frame-major), scaled x/255 - 0.5
     (DrQ-v2). Conv 3x3, stride 2, pad 1, ReLU after every layer.
     `conv_dtype` sets the conv compute dtype (bf16 option); parameters and
-    the output stay float32. `conv_impl` "xla_s2d" runs the first layer as a
-    space-to-depth conv (see Conv3x3S2), the others on cuDNN.
+    the output stay float32.
     """
 
     channels: Sequence[int] = (32, 64, 128, 256)
@@ -102,10 +79,7 @@ class Encoder(nn.Module):
         x = jnp.moveaxis(x, 1, 3).reshape((-1, h, w, s * c))  # (B, H, W, S*3)
         x = x.astype(jnp.float32) / 255.0 - 0.5
         for i, ch in enumerate(self.channels):
-            impl = self.conv_impl
-            if impl == "xla_s2d":             # space-to-depth first layer, cuDNN for the rest
-                impl = "s2d" if i == 0 else "xla"
-            x = nn.relu(Conv3x3S2(ch, self.conv_dtype, impl, name=f"conv_{i}")(x))
+            x = nn.relu(Conv3x3S2(ch, self.conv_dtype, self.conv_impl, name=f"conv_{i}")(x))
         x = x.astype(jnp.float32)
         return x.reshape((*batch, -1))
 

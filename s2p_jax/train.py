@@ -54,6 +54,10 @@ class EnvFns:
     # one compiled env step for every stream (the loop scans over streams). Without
     # it the loop switches over step_stream, which compiles one copy per stream.
     step_any: Callable | None = None
+    # Optional state -> {name: scalar}: what evaluation reports of each episode's
+    # final state (mean over eval envs, as eval_<name>); a "stage" entry also
+    # gives eval_max_stage, the highest stage an episode reached.
+    diagnostics: Callable | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -251,21 +255,28 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
         """Deterministic policy, one full episode per eval env; video of env 0."""
         e = v_reset(jax.random.split(key, config.eval_episodes))
         z = jnp.zeros((config.eval_episodes,))
+        diag = jax.vmap(env.diagnostics) if env.diagnostics is not None else (lambda _: {})
+        stage = lambda e: diag(e).get("stage", z)
 
         def decision(carry, _):
-            e, ret, succ = carry
+            e, ret, succ, top = carry
             alive = ~e.done
             act = lambda stream, obs, k: agent.act(agent_state, obs, stream, k, jnp.int32(2**30), False)
             e, _, _, after = play_streams(e, act, jnp.stack([key] * f))
             ret = ret + jnp.where(alive, e.reward, 0.0)
             succ = succ | (alive & e.done & v_success(e))
-            return (e, ret, succ), after[:, 0]
+            return (e, ret, succ, jnp.maximum(top, stage(e))), after[:, 0]
 
         first = e.obs[0, -1]
-        (e, ret, succ), shots = jax.lax.scan(decision, (e, z, z.astype(bool)), None,
-                                             length=env.decisions_per_episode)
+        (e, ret, succ, top), shots = jax.lax.scan(decision, (e, z, z.astype(bool), stage(e)), None,
+                                                  length=env.decisions_per_episode)
         video = jnp.concatenate([first[None], shots.reshape((-1, *first.shape))])
-        return {"eval_success": succ.mean(), "eval_return": ret.mean()}, video
+        final = diag(e)
+        out = {"eval_success": succ.mean(), "eval_return": ret.mean(),
+               **{f"eval_{k}": jnp.mean(v) for k, v in final.items()}}
+        if "stage" in final:
+            out["eval_max_stage"] = jnp.mean(top)
+        return out, video
 
     @jax.jit
     def evaluate(agent_state, keys):

@@ -220,20 +220,3 @@ def test_im2col_conv_equals_xla_conv():
     assert a.shape == (3, 2, 8 * 5 * 4)
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
-
-@pytest.mark.parametrize("hw", [(16, 16), (17, 15)])
-def test_space_to_depth_conv_equals_xla_conv_and_its_gradient(hw):
-    """xla_s2d (first layer as a 2x2 conv on pixel blocks) is the same function,
-    value and weight gradient, on even and odd image sizes."""
-    from s2p_jax.networks import Encoder
-    h, w = hw
-    x = jnp.asarray(np.random.default_rng(1).integers(0, 256, (3, 3, h, w, 3), dtype=np.uint8))
-    enc_a, enc_b = Encoder((4, 8), conv_impl="xla"), Encoder((4, 8), conv_impl="xla_s2d")
-    p = enc_a.init(jax.random.key(0), x)
-    with jax.default_matmul_precision("float32"):
-        a, b = enc_a.apply(p, x), enc_b.apply(p, x)
-        ga = jax.grad(lambda q: jnp.sum(enc_a.apply(q, x) ** 2))(p)["params"]["conv_0"]["kernel"]
-        gb = jax.grad(lambda q: jnp.sum(enc_b.apply(q, x) ** 2))(p)["params"]["conv_0"]["kernel"]
-    assert a.shape == b.shape == (3, 8 * ((h + 3) // 4) * ((w + 3) // 4))
-    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(ga, gb, rtol=1e-4, atol=1e-4 * float(jnp.abs(ga).max()))

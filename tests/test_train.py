@@ -215,3 +215,18 @@ def test_success_discount_follows_the_truncation_reading(terminal):
     transitions = written & ~np.asarray(rb.last)[0, 0]
     assert transitions.sum() >= 2  # every other slot is a success, then a terminal slot
     assert np.all(np.asarray(rb.discount)[0, 0][transitions] == (0.0 if terminal else 1.0))
+
+
+def test_eval_reports_final_state_diagnostics_and_max_stage():
+    """eval_<k> is the mean of the diagnostic over the final states; eval_max_stage the
+    per-episode maximum of 'stage' over time (here 'stage' is 1 only after the first decision)."""
+    env = dataclasses.replace(ENV, diagnostics=lambda s: {
+        "stage": (s.toy.t == 1).astype(jnp.float32), "decisions": s.toy.t.astype(jnp.float32)})
+    cfg = dataclasses.replace(TCFG, num_seeds=1)
+    init, _, evaluate = train.make_train(env, common, SPEC, cfg)
+    st = jax.jit(init)(train.seed_keys(0, 1))
+    m, video = evaluate(st.seeds.agent, train.eval_keys(0, 1, 0))
+    m = {k: float(np.asarray(v)[0]) for k, v in m.items()}
+    assert m["eval_max_stage"] == 1.0 and m["eval_stage"] == 0.0
+    assert 1.0 <= m["eval_decisions"] <= CFG.decisions
+    assert video.shape[1] == 1 + 2 * ENV.decisions_per_episode

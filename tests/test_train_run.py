@@ -52,6 +52,10 @@ def test_outputs(runs):
     for key in ("frames", "seed", "train_return", "eval_success", "eval_return", "fps"):
         assert all(key in x for x in lines)
     assert lines[-1]["eval_success"] is not None and lines[-1]["updates"] > 0
+    # eval diagnostics of the final states: the stage reached, distance and angle to the hole
+    last = lines[-1]
+    assert 0 <= last["eval_stage"] <= last["eval_max_stage"] <= 3
+    assert 0 < last["eval_tip_to_hole_mm"] < 200 and 0 <= last["eval_orientation_err_deg"] < 60
     steps = sorted(int(s) for s in os.listdir(os.path.join(d, "checkpoints")) if s.isdigit())
     assert steps[-1] == 4
     assert any(f.endswith(".gif") for f in os.listdir(os.path.join(d, "videos")))

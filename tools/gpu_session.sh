@@ -27,16 +27,6 @@ for s in $sections; do
       cp /tmp/prof/*.txt "$out"/ 2>/dev/null; head -30 "$out/s2p_float32_default.txt"
       echo "== 60K run"; python tools/gpu_runs.py --out "$out" --tag run60k --commit "${COMMIT:-unknown}" \
         --timeout $((575 - SECONDS)) -- "--task=trapezoid --method=s2p_drqv2 --eval_every=5000" ;;
-    s2d)  # learner: space-to-depth first layer vs cuDNN-only (same call), f32 and bf16, profiles
-      echo "== learner"; timeout 100 python -m experiments.bench learner --agents s2p \
-        --conv_impl xla,xla_s2d --conv_dtype float32 --no_flops --profile /tmp/prof 2>&1 | grep -v warp
-      timeout 50 python -m experiments.bench learner --agents s2p --conv_impl xla_s2d \
-        --conv_dtype bfloat16 --no_flops 2>&1 | grep -v "warp\|^#\|^agent\|^---"
-      timeout 60 python -m experiments.bench learner --agents drqv2 --conv_impl xla_s2d \
-        --conv_dtype float32,bfloat16 --no_flops 2>&1 | grep -v "warp\|^#\|^agent\|^---"
-      for f in s2p_xla_s2d_float32_default; do
-        cp /tmp/prof/$f.txt "$out"/; echo "== $f"; head -60 /tmp/prof/$f.txt; done
-      cp /tmp/prof/s2p_xla_float32_default.txt "$out"/ ;;
     learnerprof)
       echo "== parts"; timeout 150 python tools/perf_parts.py 2>&1 | grep -v warp
       echo "== learner + profile"; timeout 240 python -m experiments.bench learner --agents s2p,drqv2 \
