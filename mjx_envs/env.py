@@ -165,7 +165,14 @@ class PegInHole:
         rng, key_pos, key_yaw = jax.random.split(rng, 3)
         offset = jax.random.uniform(key_pos, (3,), minval=-1.0, maxval=1.0) * jnp.asarray(cfg.reset_pos_range)
         yaw = jax.random.uniform(key_yaw, (), minval=-cfg.reset_yaw_range, maxval=cfg.reset_yaw_range)
-        tip_des = jnp.asarray(self.hole_top) + jnp.array([0.0, 0.0, cfg.nominal_tip_height]) + offset
+        return self.state_at(jnp.array([0.0, 0.0, cfg.nominal_tip_height]) + offset, yaw, rng,
+                             render_params)
+
+    def state_at(self, tip_offset: jax.Array, yaw: jax.Array, rng: jax.Array | None = None,
+                 render_params: render.RenderParams | None = None) -> State:
+        """The start state with the peg tip at hole-top centre + tip_offset and this yaw (IK)."""
+        rng = jax.random.PRNGKey(0) if rng is None else rng
+        tip_des = jnp.asarray(self.hole_top) + jnp.asarray(tip_offset)
         data = mjx.make_data(self.mjx_model).replace(qpos=jnp.asarray(NOMINAL_QPOS))
         qpos = osc.solve_ik(self.mjx_model, data, self.scene.tip_site, self.scene.peg_body,
                             tip_des, osc.yaw_rotation(yaw))

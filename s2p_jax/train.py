@@ -259,21 +259,30 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
         stage = lambda e: diag(e).get("stage", z)
 
         def decision(carry, _):
-            e, ret, succ, top = carry
+            e, ret, succ, top, act_abs, act_sat, n = carry
             alive = ~e.done
             act = lambda stream, obs, k: agent.act(agent_state, obs, stream, k, jnp.int32(2**30), False)
-            e, _, _, after = play_streams(e, act, jnp.stack([key] * f))
+            e, _, acts, after = play_streams(e, act, jnp.stack([key] * f))
+            a = jnp.abs(jnp.concatenate([acts[i, :, :d] for i, d in enumerate(env.action_dims)], -1))
+            w = alive[:, None].astype(jnp.float32)
             ret = ret + jnp.where(alive, e.reward, 0.0)
             succ = succ | (alive & e.done & v_success(e))
-            return (e, ret, succ, jnp.maximum(top, stage(e))), after[:, 0]
+            return (e, ret, succ, jnp.maximum(top, stage(e)), act_abs + (w * a).sum(0),
+                    act_sat + (w * (a > 0.99)).sum(0), n + w.sum()), after[:, 0]
 
         first = e.obs[0, -1]
-        (e, ret, succ, top), shots = jax.lax.scan(decision, (e, z, z.astype(bool), stage(e)), None,
-                                                  length=env.decisions_per_episode)
+        zero_a = jnp.zeros((sum(env.action_dims),))
+        carry = (e, z, z.astype(bool), stage(e), zero_a, zero_a, jnp.zeros(()))
+        (e, ret, succ, top, act_abs, act_sat, n), shots = jax.lax.scan(
+            decision, carry, None, length=env.decisions_per_episode)
         video = jnp.concatenate([first[None], shots.reshape((-1, *first.shape))])
         final = diag(e)
+        # The deterministic policy's |action| per component (concatenated streams) and the
+        # fraction of decisions where it saturates (|a| > 0.99), over live decisions.
         out = {"eval_success": succ.mean(), "eval_return": ret.mean(),
-               **{f"eval_{k}": jnp.mean(v) for k, v in final.items()}}
+               **{f"eval_{k}": jnp.mean(v) for k, v in final.items()},
+               **{f"eval_action_abs_{i}": act_abs[i] / jnp.maximum(n, 1.0) for i in range(len(zero_a))},
+               **{f"eval_action_sat_{i}": act_sat[i] / jnp.maximum(n, 1.0) for i in range(len(zero_a))}}
         if "stage" in final:
             out["eval_max_stage"] = jnp.mean(top)
         return out, video

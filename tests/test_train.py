@@ -229,4 +229,7 @@ def test_eval_reports_final_state_diagnostics_and_max_stage():
     m = {k: float(np.asarray(v)[0]) for k, v in m.items()}
     assert m["eval_max_stage"] == 1.0 and m["eval_stage"] == 0.0
     assert 1.0 <= m["eval_decisions"] <= CFG.decisions
+    for i in range(5):                                       # S2P: (x, y, z, r) + (z)
+        assert 0.0 <= m[f"eval_action_sat_{i}"] <= 1.0 and 0.0 <= m[f"eval_action_abs_{i}"] <= 1.0
+    assert "eval_action_abs_5" not in m
     assert video.shape[1] == 1 + 2 * ENV.decisions_per_episode
