@@ -24,19 +24,18 @@ for s in $sections; do
       echo "== learner"; timeout 120 python -m experiments.bench learner --agents s2p \
         --conv_dtype float32,bfloat16 --no_flops --profile /tmp/prof 2>&1 | grep -v warp
       timeout 60 python -m experiments.bench learner --agents drqv2 --conv_dtype bfloat16 --no_flops 2>&1 | grep -v warp
-      cp /tmp/prof/*.txt "$out"/ 2>/dev/null; head -30 "$out/s2p_float32_default.txt"
+      cp /tmp/prof/*.txt "$out"/ 2>/dev/null; head -30 "$out/s2p_xla_float32_default.txt"
       echo "== 60K run"; python tools/gpu_runs.py --out "$out" --tag run60k --commit "${COMMIT:-unknown}" \
         --timeout $((575 - SECONDS)) -- "--task=trapezoid --method=s2p_drqv2 --eval_every=5000" ;;
     learnerprof)
-      echo "== parts"; timeout 150 python tools/perf_parts.py 2>&1 | grep -v warp
       echo "== learner + profile"; timeout 240 python -m experiments.bench learner --agents s2p,drqv2 \
         --conv_dtype float32,bfloat16 --profile /tmp/prof 2>&1 | grep -v warp
       cp /tmp/prof/*.txt "$out"/ 2>/dev/null
-      x=$(find /tmp/prof/s2p_float32_default -name "*.xplane.pb" | head -1)
+      x=$(find /tmp/prof/s2p_xla_float32_default -name "*.xplane.pb" | head -1)
       [ -n "$x" ] && [ "$(stat -c %s "$x")" -lt 16000000 ] && cp "$x" "$out/s2p_f32.xplane.pb"
       echo "== precision"; timeout 150 python -m experiments.bench learner --agents s2p \
         --precision float32,tensorfloat32 2>&1 | grep -v warp
-      head -45 "$out/s2p_float32_default.txt" ;;
+      head -45 "$out/s2p_xla_float32_default.txt" ;;
     train) echo "== train"; for n in 1 5; do timeout 200 python -m experiments.bench train --task=trapezoid \
       --num_envs=64 --num_seeds=$n 2>&1 | grep -v warp; done ;;
     sweep) echo "== physics sweep"; timeout 400 python -m experiments.physics_sweep --tasks x_shape rj45 \
