@@ -57,6 +57,8 @@ def main(argv=None):
         args = shlex.split(spec)
         name = "_".join([date, _flag(args, "task", "trapezoid"), _flag(args, "method", "s2p_drqv2"),
                          f"s{_flag(args, 'seed', '0')}x{_flag(args, 'num_seeds', '1')}"])
+        if any(name == q[0] for q in procs):            # same task/method/seeds twice: number them
+            name += f"_{len(procs)}"
         logdir = os.path.join(a.root, name)
         cmd = [sys.executable, "-m", "experiments.run", *args, f"--logdir={logdir}", "--no_progress"]
         os.makedirs(a.root, exist_ok=True)
