@@ -1,0 +1,65 @@
+"""The measuring tools: the FLOP counter sees the convolutions, the trace summary groups device time."""
+from __future__ import annotations
+
+import dataclasses
+import gzip
+import json
+
+import jax
+import numpy as np
+
+from experiments import bench_learner, profile_trace
+from s2p_jax import replay as R
+from s2p_jax.agents import common
+
+
+def _conv_macs(res: int, channels, cin: int = 9) -> int:
+    macs, h = 0, res
+    for c in channels:
+        h = (h - 1) // 2 + 1
+        macs += h * h * c * 9 * cin
+        cin = c
+    return macs
+
+
+def test_flop_count_includes_the_encoder_convolutions():
+    """S2P encodes 2 streams of obs (forward + backward) and next obs (forward): the count must
+    exceed the conv work alone, and be about twice DrQ-v2's (one stream)."""
+    cfg = dataclasses.replace(common.DrQV2Config(), batch_size=8, channels=(8, 16),
+                              hidden_dims=(32,), feature_dim=16)
+    flops = {}
+    for agent in ("s2p", "drqv2"):
+        spec = bench_learner._spec(agent, 24, cfg)
+        state = jax.eval_shape(lambda k: common.init(k, spec), jax.random.key(0))
+        rb = jax.eval_shape(lambda: R.init(spec.replay_config(2, 16)))
+        flops[agent] = bench_learner.count_flops(spec, state, rb)
+    conv = 2 * _conv_macs(24, (8, 16)) * 8                      # FLOPs of one forward of the batch
+    assert flops["drqv2"] > 3 * conv                            # obs fwd+bwd (~3x) + next fwd (1x)
+    assert 1.7 < flops["s2p"] / flops["drqv2"] < 2.3
+
+
+def test_trace_summary_groups_device_events_by_kernel_and_hlo_op(tmp_path):
+    events = [
+        {"ph": "M", "pid": 1, "name": "process_name", "args": {"name": "/host:CPU"}},
+        {"ph": "M", "pid": 2, "name": "process_name", "args": {"name": "/device:GPU:0"}},
+        {"ph": "M", "pid": 2, "tid": 7, "name": "thread_name", "args": {"name": "Stream #14(Compute)"}},
+        {"ph": "X", "pid": 1, "tid": 1, "ts": 0, "dur": 999.0, "name": "host work"},
+        {"ph": "X", "pid": 2, "tid": 7, "ts": 0, "dur": 300.0, "name": "loop_add_fusion.3",
+         "args": {"hlo_op": "command_buffer_26"}},
+        {"ph": "X", "pid": 2, "tid": 7, "ts": 1, "dur": 100.0, "name": "loop_add_fusion.7",
+         "args": {"hlo_op": "command_buffer_94"}},
+        {"ph": "X", "pid": 2, "tid": 7, "ts": 2, "dur": 600.0, "name": "sm90_xmma_fprop<float>",
+         "args": {"hlo_op": "cudnn-conv-bias-activation.24"}},
+    ]
+    d = tmp_path / "plugins" / "profile" / "run"
+    d.mkdir(parents=True)
+    with gzip.open(d / "host.trace.json.gz", "wt") as fh:
+        json.dump({"traceEvents": events}, fh)
+    lines = profile_trace.summarise(str(tmp_path), top=5)
+    assert lines[0].startswith("== /device:GPU:0 / Stream #14(Compute): 1.00 ms in 3 events")
+    assert "host work" not in "\n".join(lines)
+    rows = [ln for ln in lines if "%" in ln]
+    assert "sm90_xmma_fprop<>" in rows[0] and "60.0%" in rows[0]
+    assert "loop_add_fusion" in rows[1] and "x2" in rows[1] and "40.0%" in rows[1]
+    i = lines.index(rows[1])
+    assert "command_buffer_26" in lines[i + 1] and np.isclose(float(lines[i + 1].split()[0]), 0.3)
