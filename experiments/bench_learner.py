@@ -15,6 +15,7 @@ stream, two Q heads; paper-default widths.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
 import statistics
@@ -85,14 +86,14 @@ def bench_one(agent: str, conv_dtype: str, conv_impl: str, batch: int, res: int,
               profile_dir: str | None = None, flops: bool = True) -> dict:
     """Time one config; `precision` is jax_default_matmul_precision for f32
     convs and dots ('default' = the backend's choice, TF32 on recent GPUs)."""
-    if precision == "default":
-        return _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, profile_dir, flops)
-    with jax.default_matmul_precision(precision):
-        r = _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, profile_dir, flops)
-    return r
+    with (contextlib.nullcontext() if precision == "default"
+          else jax.default_matmul_precision(precision)):
+        return _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, precision,
+                          profile_dir, flops)
 
 
-def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, profile_dir, flops):
+def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, precision, profile_dir,
+               flops):
     cfg = dataclasses.replace(common.DrQV2Config(), batch_size=batch, conv_dtype=conv_dtype,
                               conv_impl=conv_impl)
     spec = _spec(agent, res, cfg)
@@ -120,8 +121,8 @@ def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, profi
         with jax.profiler.trace(profile_dir):
             state, m = compiled(state, rb, jax.random.key(99), step)
             jax.block_until_ready((state, m))
-    return dict(agent=agent, conv_dtype=conv_dtype, conv_impl=conv_impl, batch=batch, res=res,
-                updates=updates, ms=ms, gflop=flops / 1e9, tflops=flops / (ms * 1e-3) / 1e12,
+    return dict(agent=agent, conv_dtype=conv_dtype, conv_impl=conv_impl, precision=precision,
+                batch=batch, res=res, updates=updates, ms=ms, gflop=flops / 1e9, tflops=flops / (ms * 1e-3) / 1e12,
                 compile_s=compile_s, finite=bool(np.isfinite(float(m["critic_loss"]))))
 
 
@@ -164,7 +165,6 @@ def main(argv=None):
                             if a.profile else None)
                     r = bench_one(agent, dt, impl, a.batch, a.res, a.updates, a.repeats, prec,
                                   pdir, not a.no_flops)
-                    r["precision"] = prec
                     rows.append(r)
                     print(f"{r['agent']:6} {r['conv_dtype']:9} {r['conv_impl']:7} {prec:13} "
                           f"{r['ms']:9.2f} {r['gflop']:10.2f} {r['tflops']:8.3f} {r['compile_s']:9.1f}"
