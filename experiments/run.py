@@ -68,6 +68,7 @@ class RunConfig:
     batch_size: int = 256
     force_penalty: bool = False
     terminal_on_success: bool = False
+    reach_orientation_scale: float = 0.0
     action_repeat: int | None = None
     eval_every: int = 2_500
     eval_episodes: int = 10
@@ -104,6 +105,8 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "force_penalty": (bool, "force-penalised reward; S2P uses (x, y, 0, r)+(z), DrQ-v2 the planned AR-1 sequence"),
     "terminal_on_success": (bool, "success ends the episode without bootstrap (discount 0); "
                             "default: the paper's truncation, which bootstraps"),
+    "reach_orientation_scale": (float, "deviation option (docs/learning.md): k in 1/rad; the reaching "
+                                "reward is multiplied by 1 - tanh(k * orientation error); 0 = the paper"),
     "action_repeat": (int, "action repeat per primitive (default: 1 for S2P, 2 for DrQ-v2, 1 planned)"),
     "eval_every": (int, "env frames between evaluations (also one at 0 and at the end)"),
     "eval_episodes": (int, "deterministic eval episodes per seed (parallel eval envs)"),
@@ -215,6 +218,7 @@ def _validate(cfg: RunConfig) -> None:
     for name in ("warmup_frames", "num_expl_frames", "videos"):
         validate.nonnegative_int(name, getattr(cfg, name))
     validate.num_envs(cfg.num_envs, 1 if ndev == 1 or cfg.num_seeds % ndev == 0 else ndev)
+    validate.nonnegative_float("reach_orientation_scale", cfg.reach_orientation_scale)
     validate.choice("conv_impl", cfg.conv_impl, ("xla", "im2col"))
     validate.choice("conv_dtype", cfg.conv_dtype, ("float32", "bfloat16"))
     validate.int_range("image_size", cfg.image_size, 8, 512)
@@ -297,7 +301,8 @@ def build(cfg: RunConfig) -> Built:
     env = env_lib.PegInHole(env_lib.EnvConfig(
         task=cfg.task, observation="pixels", image_size=cfg.image_size,
         max_episode_steps=cfg.max_episode_steps,
-        reward=env_lib.RewardConfig(force_penalty=cfg.force_penalty)))
+        reward=env_lib.RewardConfig(force_penalty=cfg.force_penalty,
+                                    reach_orientation_scale=cfg.reach_orientation_scale)))
     senv = wrappers.SchemeEnv(env, scheme)
     fns = train.EnvFns(
         reset=senv.reset, step_stream=lambda st, stream, action: senv.step_stream(st, stream, action),
@@ -397,9 +402,17 @@ class _Stop:
             signal.signal(sig, old)
 
 
+def cache_dir() -> str:
+    """The persistent XLA compilation cache (shared with the tests): $S2P_JAX_CACHE or ~/.cache."""
+    return os.environ.get("S2P_JAX_CACHE", os.path.expanduser("~/.cache/s2p_jax/xla"))
+
+
 def main(argv=None) -> str:
     """Run (or resume) training; returns the run directory."""
     t_start = time.time()
+    # A repeated config (resume, another seed) loads its programs instead of recompiling.
+    jax.config.update("jax_compilation_cache_dir", cache_dir())
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     try:
         cfg, args = resolve(sys.argv[1:] if argv is None else list(argv))
     except validate.UsageError:

@@ -39,6 +39,12 @@ def nonnegative_int(flag: str, value) -> int:
     return value
 
 
+def nonnegative_float(flag: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+        raise UsageError(f"--{flag}={value!r} must be a number >= 0")
+    return float(value)
+
+
 def int_range(flag: str, value, low: int, high: int) -> int:
     if not isinstance(value, int) or not (low <= value <= high):
         raise UsageError(f"--{flag}={value!r} must be an integer in [{low}, {high}]")

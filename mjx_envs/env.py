@@ -45,6 +45,9 @@ class RewardConfig:
     force_penalty: bool = False
     force_threshold: float = 15.0   # N
     force_weight: float | None = None  # None: paper's per-task weight (0.8 X, 0.5 V), else 0.5
+    # Deviation option (docs/learning.md), 0 = the paper: the reaching stage becomes
+    # w_r (1 - tanh(lambda ds1)) (1 - tanh(k angle)), so the yaw is shaped before alignment.
+    reach_orientation_scale: float = 0.0  # k, 1/rad
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,6 +93,9 @@ class EnvConfig:
             raise ValueError(f"image_size={self.image_size!r} must be in [8, 512]")
         if self.timestep <= 0:
             raise ValueError(f"timestep={self.timestep!r} must be > 0")
+        if self.reward.reach_orientation_scale < 0:
+            raise ValueError(f"reach_orientation_scale={self.reward.reach_orientation_scale!r} "
+                             "must be >= 0 (0: the paper's reaching stage)")
 
 
 @struct.dataclass
@@ -140,6 +146,11 @@ class PegInHole:
         """
         return self._safe
 
+    def _poses(self, data: mjx.Data) -> mjx.Data:
+        """Body, geom, site and camera poses (and subtree COMs) of data.qpos."""
+        m = self.mjx_model
+        return mjx.camlight(m, mjx.com_pos(m, mjx.kinematics(m, data)))
+
     # ----- observations -----
     def state_obs(self, data: mjx.Data) -> jax.Array:
         """Privileged observation: peg tip relative to the hole, yaw, velocities (debug, scripted policy)."""
@@ -176,7 +187,10 @@ class PegInHole:
         data = mjx.make_data(self.mjx_model).replace(qpos=jnp.asarray(NOMINAL_QPOS))
         qpos = osc.solve_ik(self.mjx_model, data, self.scene.tip_site, self.scene.peg_body,
                             tip_des, osc.yaw_rotation(yaw))
-        data = mjx.forward(self.mjx_model, data.replace(qpos=qpos))
+        # Kinematics only: reward, observation and render read poses, and the first
+        # `controlled_step` recomputes every stage (collision, constraints) from qpos.
+        # A full mjx.forward here would compile the collision and solver a second time.
+        data = self._poses(data.replace(qpos=qpos))
         info = {"rng": rng, "steps": jnp.zeros((), jnp.int32), "target_pos": tip_des,
                 "target_yaw": yaw}
         if self.render_tables is not None:
@@ -209,7 +223,7 @@ class PegInHole:
             return osc.controlled_step(self.mjx_model, d, control), None
 
         new_data, _ = jax.lax.scan(substep, data, None, length=cfg.substeps)
-        new_data = mjx.kinematics(self.mjx_model, new_data)  # poses of the new qpos for reward / render
+        new_data = self._poses(new_data)  # poses of the new qpos for reward / render
         blowup = ~(jnp.all(jnp.isfinite(new_data.qpos)) & jnp.all(jnp.isfinite(new_data.qvel))
                    & (jnp.max(jnp.abs(new_data.qvel)) < cfg.max_joint_speed))
         # A blown-up state never reaches reward or observation: the env jumps to the
@@ -270,8 +284,11 @@ class PegInHole:
         # Reading: once the tip is in the hole ds1 grows with depth, so "alignment
         # achieved" for the insertion stage means upright and laterally within eps_a.
         inserted = (depth > 0.0) & (angle <= rc.align_angle) & (lateral <= rc.align_dist)
+        reach = rc.w_reach * (1.0 - jnp.tanh(rc.tanh_scale * ds1))
+        if rc.reach_orientation_scale:
+            reach = reach * (1.0 - jnp.tanh(rc.reach_orientation_scale * angle))
         stage_rewards = jnp.stack([
-            rc.w_reach * (1.0 - jnp.tanh(rc.tanh_scale * ds1)),
+            reach,
             3.0 + rc.w_align * (1.0 - ds1 / rc.align_dist),
             4.0 + self.w_insert * depth,
             jnp.asarray(10.0),

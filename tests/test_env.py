@@ -72,6 +72,31 @@ def test_reward_stages(offset, yaw, stage, expected):
     assert bool(success) == (stage == 3)
 
 
+def test_reach_orientation_shaping_option():
+    """reach_orientation_scale k scales the reaching stage by 1 - tanh(k angle); 0 is the paper."""
+    shaped = make_env(reward=env_lib.RewardConfig(reach_orientation_scale=2.0))
+    d = place(shaped, (0.01, 0.0, 0.02), 0.2)
+    reach = 1 - np.tanh(10 * np.hypot(0.01, 0.02))
+    np.testing.assert_allclose(float(shaped.reward(d, jnp.zeros(3))[0]), reach * (1 - np.tanh(0.4)), rtol=1e-4)
+    np.testing.assert_allclose(float(make_env().reward(d, jnp.zeros(3))[0]), reach, rtol=1e-4)
+    d = place(shaped, (0.002, 0.0, 0.002), 0.0)  # the later stages are the paper's
+    np.testing.assert_allclose(float(shaped.reward(d, jnp.zeros(3))[0]),
+                               3 + (1 - np.hypot(0.002, 0.002) / 0.005), rtol=1e-4)
+    with pytest.raises(ValueError, match="reach_orientation_scale=-1.0"):
+        env_lib.EnvConfig(reward=env_lib.RewardConfig(reach_orientation_scale=-1.0)).validate()
+
+
+def test_reset_state_renders_and_scores_as_a_full_forward():
+    """The reset computes poses only (no collision/solver compile); what it feeds the
+    observation, reward and metrics must equal a full mjx.forward of the same qpos."""
+    env = make_env(observation="pixels", image_size=16)
+    s = jax.jit(env.reset)(jax.random.PRNGKey(3))
+    full = jax.jit(lambda d: mjx.forward(env.mjx_model, d))(s.data)
+    np.testing.assert_array_equal(np.asarray(env.observe(full, s.info)), np.asarray(s.obs))
+    assert float(env.reward(full, jnp.zeros(3))[0]) == pytest.approx(float(s.reward), abs=1e-6)
+    np.testing.assert_allclose(np.asarray(env.state_obs(full)), np.asarray(env.state_obs(s.data)), atol=1e-6)
+
+
 def test_rj45_insertion_weight_and_force_penalty():
     env = make_env("rj45")
     d = place(env, (0.0, 0.0, -0.010))

@@ -47,10 +47,14 @@ def main(argv=None):
     p.add_argument("--commit", default="unknown")
     p.add_argument("--root", default="/tmp/runs")
     p.add_argument("--timeout", type=float, default=560.0, help="seconds before runs are sent SIGTERM")
+    p.add_argument("--resume", action="store_true",
+                   help="continue runs whose run directory exists (a call cut off earlier)")
     p.add_argument("runs", nargs="+")
     a = p.parse_args(argv)
     date = datetime.date.today().isoformat()
     device = _device()
+    cache = os.environ.get("S2P_JAX_CACHE", os.path.expanduser("~/.cache/s2p_jax/xla"))
+    cached = sum(len(f) for _, _, f in os.walk(cache)) if os.path.isdir(cache) else 0
     procs = []
     env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
     for spec in a.runs:
@@ -61,6 +65,8 @@ def main(argv=None):
             name += f"_{len(procs)}"
         logdir = os.path.join(a.root, name)
         cmd = [sys.executable, "-m", "experiments.run", *args, f"--logdir={logdir}", "--no_progress"]
+        if a.resume and os.path.isdir(logdir):
+            cmd.append("--resume")
         os.makedirs(a.root, exist_ok=True)
         log = open(os.path.join(a.root, name + ".log"), "w")
         procs.append((name, logdir, args, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
@@ -84,7 +90,9 @@ def main(argv=None):
             info = {"command": "python -m experiments.run " + " ".join(args),
                     "commit": a.commit, "device": device, "date": date,
                     "wall_seconds": round(walls[name], 1), "returncode": proc.returncode,
-                    "concurrent_runs": len(procs)}
+                    "concurrent_runs": len(procs), "resumed": a.resume,
+                    # compile time is only "compile included" with a cold cache
+                    "compile_cache_files_at_start": cached}
             with open(os.path.join(logdir, "run.json") if os.path.isdir(logdir) else os.devnull, "w") as fh:
                 json.dump(info, fh, indent=1)
             with open(os.path.join(a.root, name + ".log")) as fh:
@@ -109,12 +117,18 @@ def _print_curve(path: str) -> None:
     if not os.path.exists(path):
         return
     by_frames: dict[int, list[float]] = {}
+    last = None
     for line in open(path):
         m = json.loads(line)
         if m.get("eval_success") is not None:
             by_frames.setdefault(m["frames"], []).append(m["eval_success"])
+            last = m
     pts = [f"{f / 1000:.1f}K:{sum(v) / len(v):.2f}" for f, v in sorted(by_frames.items())]
     print("   eval success (mean over seeds): " + " ".join(pts))
+    if last:
+        keys = ("frames", "wall_seconds", "eval_return", "eval_max_stage", "eval_tip_to_hole_mm",
+                "eval_orientation_err_deg", "eval_action_abs_3", "eval_action_sat_3")
+        print("   last eval: " + ", ".join(f"{k}={last[k]:.4g}" for k in keys if last.get(k) is not None))
 
 
 if __name__ == "__main__":
