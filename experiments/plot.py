@@ -42,7 +42,16 @@ def method_label(cfg: dict) -> str:
     label = LABELS.get(cfg["method"], cfg["method"])
     if cfg.get("action_repeat"):
         label += f" (AR={cfg['action_repeat']})"
+    if cfg.get("reach_orientation_scale"):          # the reward deviation option (docs/learning.md)
+        label += f", orient. shaping k={cfg['reach_orientation_scale']:g}"
+    if cfg.get("terminal_on_success"):
+        label += ", terminal success"
     return label
+
+
+def deviates(cfg: dict) -> bool:
+    """A run with a deviation option from the paper (drawn dashed)."""
+    return bool(cfg.get("reach_orientation_scale") or cfg.get("terminal_on_success"))
 
 
 def aggregate(curves: dict):
@@ -66,7 +75,7 @@ def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_succe
         cfg, curves = load_run(d, metric)
         task = cfg["task"] + (" (force)" if cfg.get("force_penalty") else "")
         label = method_label(cfg)
-        methods[label] = cfg["method"]
+        methods[label] = (cfg["method"], deviates(cfg))
         groups[task].setdefault(label, {}).update(curves)
     tasks = sorted(groups)
     cols = min(5, len(tasks))
@@ -78,12 +87,14 @@ def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_succe
             if not curves:
                 continue
             x, mean, std, n = aggregate(curves)
-            c = COLORS.get(methods[label])
+            method, dashed = methods[label]
+            c = COLORS.get(method)
             if metric == "eval_success":
                 lo, hi, k = np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), 100
             else:
                 lo, hi, k = mean - std, mean + std, 1
-            ax.plot(x / 1e3, k * mean, color=c, label=f"{label} (n={n})", lw=1.6)
+            ax.plot(x / 1e3, k * mean, color=c, label=f"{label} (n={n})", lw=1.6,
+                    ls="--" if dashed else "-")
             ax.fill_between(x / 1e3, k * lo, k * hi, color=c, alpha=0.2, lw=0)
             fmax = max(fmax, x.max())
         if fmax:
@@ -97,11 +108,17 @@ def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_succe
         ax.set_ylabel(METRICS[metric])
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
-    handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=max(1, len(labels)), frameon=False)
+    legend = {}                                        # every method of every panel, once
+    for ax in axes.flat:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            legend.setdefault(lab.rsplit(" (n=", 1)[0], (h, lab))
+    handles, labels = [h for h, _ in legend.values()], [lab for _, lab in legend.values()]
+    ncol = max(1, min(len(labels), cols))
+    fig.legend(handles, labels, loc="lower center", ncol=ncol, frameon=False, fontsize="small")
+    legend_rows = math.ceil(len(labels) / ncol)
     if title:
         fig.suptitle(title)
-    fig.tight_layout(rect=(0, 0.08 if rows == 1 else 0.04, 1, 1))
+    fig.tight_layout(rect=(0, (0.08 if rows == 1 else 0.04) * legend_rows, 1, 1))
     fig.savefig(out, dpi=130)
     plt.close(fig)
     return out

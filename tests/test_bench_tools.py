@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import gzip
+import os
 import json
 
 import jax
@@ -63,3 +64,25 @@ def test_trace_summary_groups_device_events_by_kernel_and_hlo_op(tmp_path):
     assert "loop_add_fusion" in rows[1] and "x2" in rows[1] and "40.0%" in rows[1]
     i = lines.index(rows[1])
     assert "command_buffer_26" in lines[i + 1] and np.isclose(float(lines[i + 1].split()[0]), 0.3)
+
+
+def test_gpu_runs_names_deviations_and_kills_runs_that_ignore_sigterm():
+    """The device helper must return before the call limit even if a run ignores SIGTERM."""
+    import subprocess
+    import sys
+    import time
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
+    import gpu_runs
+
+    assert gpu_runs.run_name(["--task=x_shape", "--method=drqv2"], "D") == "D_x_shape_drqv2_s0x1"
+    assert gpu_runs.run_name(["--reach_orientation_scale=2", "--num_seeds=3"], "D") == \
+        "D_trapezoid_s2p_drqv2_orient2_s0x3"
+    t0 = time.time()
+    polite = subprocess.Popen(["sleep", "30"])                                  # dies on SIGTERM
+    stubborn = subprocess.Popen(["bash", "-c", "trap '' TERM; sleep 30"])      # needs SIGKILL
+    quick = subprocess.Popen(["true"])
+    walls = gpu_runs.wait_all([("p", polite, t0), ("s", stubborn, t0), ("q", quick, t0)],
+                              timeout=1.0, grace=1.0, poll=0.1)
+    assert time.time() - t0 < 10 and set(walls) == {"p", "s", "q"}
+    assert walls["q"] < 1.0 and polite.returncode == -15 and stubborn.returncode == -9

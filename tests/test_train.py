@@ -186,6 +186,10 @@ def test_plot_pools_seeds_per_task_and_method(tmp_path):
     assert n == 3 and len(x) == 7 and mean[-1] == 1.0 and std[0] > 0
     out = plot.plot(dirs, str(tmp_path / "fig.png"))
     assert os.path.getsize(out) > 10_000
+    # a deviation option is named in the label (and never pooled with the paper's config)
+    shaped = {"task": "square", "method": "drqv2", "reach_orientation_scale": 2.0}
+    assert plot.method_label(shaped) == "DrQ-v2, orient. shaping k=2" and plot.deviates(shaped)
+    assert plot.method_label({"method": "drqv2"}) == "DrQ-v2" and not plot.deviates({"method": "drqv2"})
 
 
 @pytest.mark.parametrize("preset", ["default", "smoke", "fig_benchmark", "fig_force", "ablation_ar"])

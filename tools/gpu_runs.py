@@ -40,13 +40,51 @@ def _flag(args: list[str], name: str, default: str) -> str:
     return default
 
 
+def run_name(args: list[str], date: str) -> str:
+    """<date>_<task>_<method>[_orient<k>]_s<seed>x<num_seeds> (the results/ folder name)."""
+    orient = _flag(args, "reach_orientation_scale", "0")
+    return "_".join([date, _flag(args, "task", "trapezoid"), _flag(args, "method", "s2p_drqv2"),
+                     *([f"orient{orient}"] if float(orient) else []),
+                     f"s{_flag(args, 'seed', '0')}x{_flag(args, 'num_seeds', '1')}"])
+
+
+def wait_all(procs, timeout: float, grace: float, poll: float = 1.0) -> dict[str, float]:
+    """Wait for (name, Popen, t0) runs; SIGTERM at `timeout`, SIGKILL `grace` s later.
+
+    run.py checkpoints after the chunk it is in when SIGTERM comes; a chunk
+    (or a compile) longer than the grace is killed so the caller can still pack
+    what was written before the device call's own limit. Returns wall seconds.
+    """
+    deadline, kill_at = time.time() + timeout, float("inf")
+    walls: dict[str, float] = {}
+    while len(walls) < len(procs):
+        for name, proc, t0 in procs:
+            if name not in walls and proc.poll() is not None:
+                walls[name] = time.time() - t0
+        if time.time() > deadline:
+            for _, proc, _ in procs:
+                if proc.poll() is None:
+                    proc.terminate()
+            kill_at, deadline = time.time() + grace, float("inf")
+        if time.time() > kill_at:
+            for _, proc, _ in procs:
+                if proc.poll() is None:
+                    proc.kill()
+            kill_at = float("inf")
+        time.sleep(poll)
+    return walls
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="gpu_runs", description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True)
     p.add_argument("--tag", required=True)
     p.add_argument("--commit", default="unknown")
     p.add_argument("--root", default="/tmp/runs")
-    p.add_argument("--timeout", type=float, default=560.0, help="seconds before runs are sent SIGTERM")
+    p.add_argument("--timeout", type=float, default=480.0, help="seconds before runs are sent SIGTERM")
+    p.add_argument("--grace", type=float, default=40.0,
+                   help="seconds a run gets after SIGTERM (to finish its chunk and checkpoint) "
+                        "before SIGKILL; keep timeout + grace + ~20 s of packing under the call limit")
     p.add_argument("--resume", action="store_true",
                    help="continue runs whose run directory exists (a call cut off earlier)")
     p.add_argument("runs", nargs="+")
@@ -59,8 +97,7 @@ def main(argv=None):
     env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
     for spec in a.runs:
         args = shlex.split(spec)
-        name = "_".join([date, _flag(args, "task", "trapezoid"), _flag(args, "method", "s2p_drqv2"),
-                         f"s{_flag(args, 'seed', '0')}x{_flag(args, 'num_seeds', '1')}"])
+        name = run_name(args, date)
         if any(name == q[0] for q in procs):            # same task/method/seeds twice: number them
             name += f"_{len(procs)}"
         logdir = os.path.join(a.root, name)
@@ -71,18 +108,7 @@ def main(argv=None):
         log = open(os.path.join(a.root, name + ".log"), "w")
         procs.append((name, logdir, args, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
                                                            env=env), time.time(), log))
-    deadline = time.time() + a.timeout
-    walls = {}
-    while len(walls) < len(procs):
-        for name, _, _, proc, t0, _ in procs:
-            if name not in walls and proc.poll() is not None:
-                walls[name] = time.time() - t0
-        if time.time() > deadline:
-            for name, _, _, proc, _, _ in procs:
-                if proc.poll() is None:
-                    proc.terminate()       # run.py checkpoints and exits 128+15
-            deadline = float("inf")
-        time.sleep(1.0)
+    walls = wait_all([(name, proc, t0) for name, _, _, proc, t0, _ in procs], a.timeout, a.grace)
     tar_path = os.path.join(a.out, f"{a.tag}.tar.gz")
     with tarfile.open(tar_path, "w:gz") as tar:
         for name, logdir, args, proc, t0, log in procs:

@@ -26,7 +26,7 @@ for s in $sections; do
       timeout 60 python -m experiments.bench learner --agents drqv2 --conv_dtype bfloat16 --no_flops 2>&1 | grep -v warp
       cp /tmp/prof/*.txt "$out"/ 2>/dev/null; head -30 "$out/s2p_xla_float32_default.txt"
       echo "== 60K run"; python tools/gpu_runs.py --out "$out" --tag run60k --commit "${COMMIT:-unknown}" \
-        --timeout $((575 - SECONDS)) -- "--task=trapezoid --method=s2p_drqv2 --eval_every=5000" ;;
+        --timeout $((520 - SECONDS)) -- "--task=trapezoid --method=s2p_drqv2 --eval_every=5000" ;;
     learnerprof)
       echo "== learner + profile"; timeout 240 python -m experiments.bench learner --agents s2p,drqv2 \
         --conv_dtype float32,bfloat16 --profile /tmp/prof 2>&1 | grep -v warp
