@@ -29,6 +29,7 @@ from experiments import presets, validate
 from s2p_jax import checkpoint as ckpt_lib
 from s2p_jax import replay as replay_lib
 from s2p_jax import train
+from s2p_jax.networks import CONV_IMPLS
 
 
 # ------------------------------------------------------------------ methods
@@ -117,7 +118,8 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "max_episode_steps": (int, "env steps per episode"),
     "image_size": (int, "wrist-camera image side in pixels"),
     "feature_dim": (int, "actor/critic trunk width"),
-    "conv_impl": (str, "encoder conv: xla (GPU) or im2col (fast in lax.scan on CPU)"),
+    "conv_impl": (str, "encoder conv: xla (GPU), xla_cpad (xla, input channels padded to a multiple "
+                  "of 8) or im2col (fast in lax.scan on CPU)"),
     "conv_dtype": (str, "encoder conv compute dtype: float32 (the paper) or bfloat16 (faster on GPU; "
                    "params, optimiser and heads stay float32)"),
     "videos": (int, "eval points that write a wrist-camera GIF"),
@@ -219,7 +221,7 @@ def _validate(cfg: RunConfig) -> None:
         validate.nonnegative_int(name, getattr(cfg, name))
     validate.num_envs(cfg.num_envs, 1 if ndev == 1 or cfg.num_seeds % ndev == 0 else ndev)
     validate.nonnegative_float("reach_orientation_scale", cfg.reach_orientation_scale)
-    validate.choice("conv_impl", cfg.conv_impl, ("xla", "im2col"))
+    validate.choice("conv_impl", cfg.conv_impl, CONV_IMPLS)
     validate.choice("conv_dtype", cfg.conv_dtype, ("float32", "bfloat16"))
     validate.int_range("image_size", cfg.image_size, 8, 512)
     if cfg.action_repeat is not None:

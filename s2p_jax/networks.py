@@ -23,10 +23,17 @@ def _dense(features: int, name: str | None = None) -> nn.Dense:
     return nn.Dense(features, kernel_init=_linear_init, bias_init=_zeros, name=name)
 
 
+CONV_IMPLS = ("xla", "xla_cpad", "im2col")
+
+
 class Conv3x3S2(nn.Module):
     """Conv 3x3, stride 2, pad 1 (params named and shaped as nn.Conv's).
 
-    impl "xla": lax.conv_general_dilated (cuDNN on GPU). impl "im2col": nine
+    impl "xla": lax.conv_general_dilated (cuDNN on GPU). impl "xla_cpad": the
+    same, with the input channels (and the kernel's) zero-padded to a multiple
+    of 8, so the 9-channel first layer can use tensor-core kernels (the
+    profile in docs/benchmarks.md shows generic ones); zero channels add
+    nothing, so the function and the params are the same. impl "im2col": nine
     strided slices + one matmul; same function and params, but its gradient
     stays fast inside lax.scan on XLA:CPU, where the conv gradient is ~10x
     slower inside a loop body than outside (measured, jax 0.10.2).
@@ -43,7 +50,11 @@ class Conv3x3S2(nn.Module):
         b = self.param("bias", _zeros, (self.features,), jnp.float32)
         dtype = jnp.dtype(self.dtype)
         x, k = x.astype(dtype), k.astype(dtype)
-        if self.impl == "xla":
+        if self.impl == "xla_cpad" and cin % 8:
+            extra = 8 - cin % 8
+            x = jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, extra)))
+            k = jnp.pad(k, ((0, 0), (0, 0), (0, extra), (0, 0)))
+        if self.impl in ("xla", "xla_cpad"):
             y = jax.lax.conv_general_dilated(
                 x, k, window_strides=(2, 2), padding=((1, 1), (1, 1)),
                 dimension_numbers=("NHWC", "HWIO", "NHWC"))
@@ -55,7 +66,7 @@ class Conv3x3S2(nn.Module):
                     for i in range(3) for j in range(3)]
             y = jnp.concatenate(cols, -1) @ k.reshape(9 * cin, self.features)
         else:
-            raise ValueError(f"conv_impl {self.impl!r}: use 'xla' or 'im2col'")
+            raise ValueError(f"conv_impl {self.impl!r}: use one of {', '.join(CONV_IMPLS)}")
         return y + b.astype(dtype)
 
 

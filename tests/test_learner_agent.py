@@ -211,12 +211,18 @@ def test_bf16_conv_runs():
     assert out.params["encoder"]["conv_0"]["kernel"].dtype == jnp.float32
 
 
-def test_im2col_conv_equals_xla_conv():
+@pytest.mark.parametrize("impl", ["im2col", "xla_cpad"])
+def test_conv_impls_equal_xla_conv_and_its_gradient(impl):
+    """Every conv_impl is the same function of the same params (value and kernel gradient)."""
     from s2p_jax.networks import Encoder
     x = jnp.asarray(np.random.default_rng(0).integers(0, 256, (3, 2, 3, 17, 16, 3), dtype=np.uint8))
     p = Encoder((4, 8), conv_impl="xla").init(jax.random.key(0), x)
     a = Encoder((4, 8), conv_impl="xla").apply(p, x)
-    b = Encoder((4, 8), conv_impl="im2col").apply(p, x)
+    b = Encoder((4, 8), conv_impl=impl).apply(p, x)
     assert a.shape == (3, 2, 8 * 5 * 4)
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    grad = lambda i: jax.grad(lambda q: Encoder((4, 8), conv_impl=i).apply(q, x).sum())(p)
+    ga, gb = grad("xla"), grad(impl)
+    assert gb["params"]["conv_0"]["kernel"].shape == (3, 3, 9, 4)
+    jax.tree.map(lambda u, v: np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-3), ga, gb)
 
