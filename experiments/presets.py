@@ -26,6 +26,9 @@ PRESETS: dict[str, dict] = {
                   eval_episodes=4, checkpoint_every=2_000, log_every=200, warmup_frames=400,
                   num_expl_frames=400, max_episode_steps=40, channels=(8, 16), feature_dim=16,
                   hidden_dims=(32,), conv_impl="im2col", videos=3),
+    # The paper's config plus the yaw-shaping deviation that made trapezoid and
+    # X-shape learn in our runs (docs/learning.md); not the paper's reward.
+    "shaped": dict(reach_orientation_scale=2.0),
     # Fig. rr_2: ten tasks, S2P-DrQ-v2 vs DrQ-v2, 5 seeds, no force penalty.
     "fig_benchmark": dict(num_seeds=5),
     # Fig. rr_force: force-penalised X / V; DrQ-v2 runs its planned AR-1 sequence.
