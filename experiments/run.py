@@ -288,6 +288,11 @@ class Built:
     evaluate: Any
     shardings: Any
     frames_per_chunk: int
+    compiled: dict = dataclasses.field(default_factory=dict)   # name -> AOT executable (precompile)
+
+    def fn(self, name: str):
+        """The compiled executable of `init` / `evaluate` / `run_chunk` if precompiled, else the jit."""
+        return self.compiled.get(name, getattr(self, name))
 
 
 _BUILT: dict[tuple, Built] = {}
@@ -335,6 +340,28 @@ def build(cfg: RunConfig) -> Built:
                   tcfg.chunk_iters * cfg.num_envs * fpd)
     _BUILT[key] = built
     return built
+
+
+def precompile(b: Built, cfg: RunConfig) -> None:
+    """Compile init, evaluate and run_chunk at the same time, in threads.
+
+    The three are independent given the state's shapes (jax.eval_shape), and
+    each carries the MJX physics and the renderer; compiled one after the other
+    they were most of a run's start-up. Tracing stays serial (Python), the XLA
+    compiles overlap. Single-device only (sharded programs compile lazily);
+    S2P_JAX_SERIAL_COMPILE=1 turns it off. Memoised in `b.compiled`.
+    """
+    if b.compiled or b.shardings is not None or os.environ.get("S2P_JAX_SERIAL_COMPILE") == "1":
+        return
+    from concurrent.futures import ThreadPoolExecutor
+    keys = train.seed_keys(cfg.seed, cfg.num_seeds)
+    state = jax.eval_shape(b.init, keys)
+    eval_keys = jax.eval_shape(lambda: train.eval_keys(cfg.seed, cfg.num_seeds, 0))
+    lowered = {"init": b.init.lower(keys), "evaluate": b.evaluate.lower(state.seeds.agent, eval_keys),
+               "run_chunk": b.run_chunk.lower(state)}
+    with ThreadPoolExecutor(len(lowered)) as pool:
+        futures = {k: pool.submit(low.compile) for k, low in lowered.items()}
+        b.compiled.update({k: f.result() for k, f in futures.items()})
 
 
 # ------------------------------------------------------------------ outputs
@@ -423,6 +450,7 @@ def main(argv=None) -> str:
     ckpt_dir = os.path.join(run_dir, "checkpoints")
     metrics_path = os.path.join(run_dir, "metrics.jsonl")
     b = build(cfg)
+    precompile(b, cfg)
     fpd = b.env_fns.frames_per_decision
     n_chunks = total_chunks(cfg, fpd)
     seeds = [cfg.seed + i for i in range(cfg.num_seeds)]
@@ -442,7 +470,7 @@ def main(argv=None) -> str:
     else:
         os.makedirs(run_dir, exist_ok=True)
         ckpt = ckpt_lib.Checkpointer(ckpt_dir)
-        state, chunk, n_lines = b.init(train.seed_keys(cfg.seed, cfg.num_seeds)), 0, 0
+        state, chunk, n_lines = b.fn("init")(train.seed_keys(cfg.seed, cfg.num_seeds)), 0, 0
     state = train.place(state, b.shardings)
     resolved = {"run": dataclasses.asdict(cfg),
                 "derived": {"chunk_iters": b.train_config.chunk_iters, "frames_per_chunk": b.frames_per_chunk,
@@ -466,7 +494,7 @@ def main(argv=None) -> str:
     latest_eval: dict[str, Any] = {}
 
     def evaluate(c: int) -> dict:
-        m, video = b.evaluate(state.seeds.agent, train.eval_keys(cfg.seed, cfg.num_seeds, c))
+        m, video = b.fn("evaluate")(state.seeds.agent, train.eval_keys(cfg.seed, cfg.num_seeds, c))
         m = jax.tree.map(np.asarray, m)
         frames = c * b.frames_per_chunk
         vid_every = max(1, cfg.frames // max(cfg.videos - 1, 1))
@@ -508,7 +536,7 @@ def main(argv=None) -> str:
     with _Stop() as stop:
         while chunk < n_chunks:
             t0 = time.time()
-            state, m = b.run_chunk(state)
+            state, m = b.fn("run_chunk")(state)
             m = jax.tree.map(np.asarray, m)          # waits for the chunk
             dt = time.time() - t0
             chunk += 1

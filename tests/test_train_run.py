@@ -65,7 +65,11 @@ def test_resume_continues_exactly(runs):
     assert len(runs["stopped"]) == 3                       # chunk 0 eval line + 2 chunks
     assert _stable(_lines(runs["part"])) == _stable(_lines(runs["full"]))
     cfg, _ = run.resolve(TINY + [f"--logdir={runs['root']}/unused"])
-    assert run.build(cfg).run_chunk._cache_size() == 1      # the resumed run reused the compile
+    b = run.build(cfg)
+    if b.compiled:   # precompiled once (init, evaluate, run_chunk in parallel), reused by every run here
+        assert set(b.compiled) == {"init", "evaluate", "run_chunk"} and b.run_chunk._cache_size() == 0
+    else:            # S2P_JAX_SERIAL_COMPILE=1: the lazily jitted chunk compiled once
+        assert b.run_chunk._cache_size() == 1
 
 
 def test_resume_errors_leave_the_run_alone(runs):
