@@ -47,6 +47,8 @@ def main(argv=None):
     p.add_argument("--image_size", type=int, default=None)
     p.add_argument("--chunk_iters", type=int, default=10, help="vector steps per timed chunk")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--loop_only", action="store_true",
+                   help="time only init, compile and the full loop (no per-part compiles): for seed scaling")
     args = p.parse_args(argv)
     validate.preset(args.preset, presets.PRESETS)
     values = presets.resolve(args.preset)
@@ -79,6 +81,16 @@ def main(argv=None):
         st, _ = b.run_chunk(st)
     jax.block_until_ready(st)
     loop = (time.perf_counter() - t0) / args.repeats / args.chunk_iters
+    frames = cfg.num_envs * fpd * cfg.num_seeds
+    steps_60k = -(-presets.DEFAULT["frames"] // (cfg.num_envs * fpd))
+    print(f"\ninit {t_init:.1f} s, first chunk (compile + run) {t_first:.1f} s")
+    print(f"full loop: {loop * 1e3:.2f} ms per vector step = {frames / loop:,.0f} env frames/s "
+          f"({frames} frames per vector step)")
+    # a projection, not a run: no evals or checkpoints
+    print(f"60K frames per seed, projected: init + first chunk + {steps_60k - args.chunk_iters} more vector "
+          f"steps = {t_init + t_first + (steps_60k - args.chunk_iters) * loop:.0f} s\n", flush=True)
+    if args.loop_only:
+        return {"loop_s": loop, "fps": frames / loop, "init_s": t_init, "first_chunk_s": t_first}
 
     agent = __import__(run.METHODS[cfg.method].agent, fromlist=["x"])
     env, senv, nstreams = b.env.env, b.env, len(scheme.action_dims)
@@ -105,10 +117,6 @@ def main(argv=None):
     parts["  render"] = rend * k
     parts["  physics (env step - render)"] = (env_t - rend) * k
     parts[f"updates ({b.train_config.updates_per_iter} x batch {cfg.batch_size})"] = updates * k
-    frames = cfg.num_envs * fpd * cfg.num_seeds
-    print(f"\ninit {t_init:.1f} s, first chunk (compile + run) {t_first:.1f} s")
-    print(f"full loop: {loop * 1e3:.2f} ms per vector step = {frames / loop:,.0f} env frames/s "
-          f"({frames} frames per vector step)\n")
     print(f"| {'part':38s} | ms / vector step | share of loop |")
     print(f"|{'-' * 40}|------------------|---------------|")
     for name, t in parts.items():

@@ -86,3 +86,13 @@ def test_gpu_runs_names_deviations_and_kills_runs_that_ignore_sigterm():
                               timeout=1.0, grace=1.0, poll=0.1)
     assert time.time() - t0 < 10 and set(walls) == {"p", "s", "q"}
     assert walls["q"] < 1.0 and polite.returncode == -15 and stubborn.returncode == -9
+
+
+def test_bench_train_loop_only_reports_throughput_and_a_60k_projection(capsys):
+    """The seed-scaling benchmark (issue 5) runs on CPU at smoke size and prints its projection."""
+    from experiments import bench_train
+    out = bench_train.main(["--preset=smoke", "--task=square", "--num_envs=2", "--chunk_iters=2",
+                            "--repeats=1", "--loop_only"])
+    printed = capsys.readouterr().out
+    assert out["loop_s"] > 0 and out["fps"] > 0 and out["first_chunk_s"] > out["loop_s"]
+    assert "60K frames per seed, projected:" in printed and "| part" not in printed
