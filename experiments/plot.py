@@ -42,16 +42,20 @@ def method_label(cfg: dict) -> str:
     label = LABELS.get(cfg["method"], cfg["method"])
     if cfg.get("action_repeat"):
         label += f" (AR={cfg['action_repeat']})"
-    if cfg.get("reach_orientation_scale"):          # the reward deviation option (docs/learning.md)
-        label += f", orient. shaping k={cfg['reach_orientation_scale']:g}"
-    if cfg.get("terminal_on_success"):
-        label += ", terminal success"
+    for key, name in DEVIATIONS.items():
+        if cfg.get(key):
+            label += ", " + name(cfg[key])
     return label
+
+
+# Config fields that depart from the paper when set (docs/learning.md, docs/training.md).
+DEVIATIONS = {"reach_orientation_scale": lambda k: f"orient. shaping k={k:g}",
+              "terminal_on_success": lambda _: "terminal success"}
 
 
 def deviates(cfg: dict) -> bool:
     """A run with a deviation option from the paper (drawn dashed)."""
-    return bool(cfg.get("reach_orientation_scale") or cfg.get("terminal_on_success"))
+    return any(cfg.get(key) for key in DEVIATIONS)
 
 
 def aggregate(curves: dict):

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import presets, validate
+from experiments import compile_cache, presets, validate
 from s2p_jax import checkpoint as ckpt_lib
 from s2p_jax import replay as replay_lib
 from s2p_jax import train
@@ -431,17 +431,11 @@ class _Stop:
             signal.signal(sig, old)
 
 
-def cache_dir() -> str:
-    """The persistent XLA compilation cache (shared with the tests): $S2P_JAX_CACHE or ~/.cache."""
-    return os.environ.get("S2P_JAX_CACHE", os.path.expanduser("~/.cache/s2p_jax/xla"))
-
-
 def main(argv=None) -> str:
     """Run (or resume) training; returns the run directory."""
     t_start = time.time()
     # A repeated config (resume, another seed) loads its programs instead of recompiling.
-    jax.config.update("jax_compilation_cache_dir", cache_dir())
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    compile_cache.enable()
     try:
         cfg, args = resolve(sys.argv[1:] if argv is None else list(argv))
     except validate.UsageError:

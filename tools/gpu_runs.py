@@ -24,6 +24,9 @@ import sys
 import tarfile
 import time
 
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from experiments import compile_cache  # noqa: E402  (no jax import)
+
 
 def _device() -> str:
     try:
@@ -91,7 +94,7 @@ def main(argv=None):
     a = p.parse_args(argv)
     date = datetime.date.today().isoformat()
     device = _device()
-    cache = os.environ.get("S2P_JAX_CACHE", os.path.expanduser("~/.cache/s2p_jax/xla"))
+    cache = compile_cache.cache_dir()
     cached = sum(len(f) for _, _, f in os.walk(cache)) if os.path.isdir(cache) else 0
     procs = []
     env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")

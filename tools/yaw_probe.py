@@ -28,7 +28,8 @@ YAW_RULES = ("none", "noise", "fix")
 
 
 def straight_down(env: PegInHole, state, key, yaw_rule: str) -> jax.Array:
-    rel, yaw = env.state_obs(state.data)[:3], env.state_obs(state.data)[3]
+    obs = env.state_obs(state.data)
+    rel, yaw = obs[:3], obs[3]
     scale = env.config.pos_action_scale
     a_xy = -rel[:2] / scale
     a_z = jnp.where(jnp.linalg.norm(rel[:2]) < 0.002, -1.0, (0.003 - rel[2]) / scale)
