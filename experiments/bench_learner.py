@@ -83,19 +83,22 @@ def _replay(spec, num_envs=2, slots=64, seed=0):
 
 def bench_one(agent: str, conv_dtype: str, conv_impl: str, batch: int, res: int,
               updates: int, repeats: int, precision: str = "default",
-              profile_dir: str | None = None, flops: bool = True) -> dict:
+              profile_dir: str | None = None, flops: bool = True,
+              augment_at_gather: bool | None = None) -> dict:
     """Time one config; `precision` is jax_default_matmul_precision for f32
     convs and dots ('default' = the backend's choice, TF32 on recent GPUs)."""
     with (contextlib.nullcontext() if precision == "default"
           else jax.default_matmul_precision(precision)):
         return _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, precision,
-                          profile_dir, flops)
+                          profile_dir, flops, augment_at_gather)
 
 
 def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, precision, profile_dir,
-               flops):
+               flops, augment_at_gather):
     cfg = dataclasses.replace(common.DrQV2Config(), batch_size=batch, conv_dtype=conv_dtype,
                               conv_impl=conv_impl)
+    if augment_at_gather is not None:
+        cfg = dataclasses.replace(cfg, augment_at_gather=augment_at_gather)
     spec = _spec(agent, res, cfg)
     state = common.init(jax.random.key(0), spec)
     rb = _replay(spec)
@@ -122,6 +125,7 @@ def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, preci
             state, m = compiled(state, rb, jax.random.key(99), step)
             jax.block_until_ready((state, m))
     return dict(agent=agent, conv_dtype=conv_dtype, conv_impl=conv_impl, precision=precision,
+                augment_at_gather=cfg.augment_at_gather,
                 batch=batch, res=res, updates=updates, ms=ms, gflop=flops / 1e9, tflops=flops / (ms * 1e-3) / 1e12,
                 compile_s=compile_s, finite=bool(np.isfinite(float(m["critic_loss"]))))
 
@@ -142,6 +146,9 @@ def main(argv=None):
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="trace one extra scan per config into DIR/<agent>_<conv>_<precision> "
                         "and print where the device time goes")
+    p.add_argument("--augment_at_gather", default="default",
+                   help="comma list of default | on | off: the random shift as a crop in the replay "
+                        "gather (frames stored padded) or on the sampled batch")
     p.add_argument("--no_flops", action="store_true",
                    help="skip the FLOP count (an XLA:CPU compile per config)")
     p.add_argument("--quick", action="store_true", help="2 updates x 1 repeat (CPU smoke run)")
@@ -153,20 +160,26 @@ def main(argv=None):
     dev = jax.devices()[0]
     print(f"# jax {jax.__version__} on {dev.platform}:{getattr(dev, 'device_kind', '?')}, "
           f"batch {a.batch}, {a.res}x{a.res}, {a.updates} updates/scan, median of {a.repeats}")
-    hdr = f"{'agent':6} {'conv':9} {'impl':7} {'precision':13} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
+    gathers = {"default": None, "on": True, "off": False}
+    for g in a.augment_at_gather.split(","):
+        if g not in gathers:
+            p.error(f"--augment_at_gather {g!r}: use default, on or off")
+    hdr = f"{'agent':6} {'conv':9} {'impl':8} {'gather':6} {'precision':13} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
     print(hdr)
     print("-" * len(hdr))
     rows = []
     for agent in a.agents.split(","):
         for impl in impls:
             for dt in a.conv_dtype.split(","):
-                for prec in a.precision.split(","):
-                    pdir = (os.path.join(a.profile, f"{agent}_{impl}_{dt}_{prec}")
+                for prec, g in [(x, y) for x in a.precision.split(",")
+                                for y in a.augment_at_gather.split(",")]:
+                    pdir = (os.path.join(a.profile, f"{agent}_{impl}_{dt}_{prec}_{g}")
                             if a.profile else None)
                     r = bench_one(agent, dt, impl, a.batch, a.res, a.updates, a.repeats, prec,
-                                  pdir, not a.no_flops)
+                                  pdir, not a.no_flops, gathers[g])
                     rows.append(r)
-                    print(f"{r['agent']:6} {r['conv_dtype']:9} {r['conv_impl']:7} {prec:13} "
+                    gather = "on" if r["augment_at_gather"] else "off"
+                    print(f"{r['agent']:6} {r['conv_dtype']:9} {r['conv_impl']:8} {gather:6} {prec:13} "
                           f"{r['ms']:9.2f} {r['gflop']:10.2f} {r['tflops']:8.3f} {r['compile_s']:9.1f}"
                           + ("" if r["finite"] else "  (non-finite loss!)"), flush=True)
                     if pdir:

@@ -45,6 +45,8 @@ def main(argv=None):
     p.add_argument("--utd", type=int, default=None, help="[default: the preset's, 2 for the paper]")
     p.add_argument("--batch_size", type=int, default=None)
     p.add_argument("--image_size", type=int, default=None)
+    p.add_argument("--conv_impl", default=None, help="[default: the preset's]")
+    p.add_argument("--augment_at_gather", default=None, choices=("on", "off"), help="[default: the preset's]")
     p.add_argument("--chunk_iters", type=int, default=10, help="vector steps per timed chunk")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--loop_only", action="store_true",
@@ -52,7 +54,10 @@ def main(argv=None):
     args = p.parse_args(argv)
     validate.preset(args.preset, presets.PRESETS)
     values = presets.resolve(args.preset)
-    for k in ("task", "method", "num_envs", "num_seeds", "utd", "batch_size", "image_size"):
+    if args.augment_at_gather is not None:
+        args.augment_at_gather = args.augment_at_gather == "on"
+    for k in ("task", "method", "num_envs", "num_seeds", "utd", "batch_size", "image_size",
+              "conv_impl", "augment_at_gather"):
         if getattr(args, k) is not None:
             values[k] = getattr(args, k)
     fields = {f.name for f in dataclasses.fields(run.RunConfig)}

@@ -84,6 +84,7 @@ class RunConfig:
     hidden_dims: tuple = (1024, 1024)
     conv_impl: str = "xla"
     conv_dtype: str = "float32"
+    augment_at_gather: bool = False
     videos: int = 4
     logdir: str = ""
 
@@ -119,9 +120,11 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "image_size": (int, "wrist-camera image side in pixels"),
     "feature_dim": (int, "actor/critic trunk width"),
     "conv_impl": (str, "encoder conv: xla (GPU), xla_cpad (xla, input channels padded to a multiple "
-                  "of 8) or im2col (fast in lax.scan on CPU)"),
+                  "of 8), xla_nchw (xla on channel-major activations) or im2col (fast in lax.scan on CPU)"),
     "conv_dtype": (str, "encoder conv compute dtype: float32 (the paper) or bfloat16 (faster on GPU; "
                    "params, optimiser and heads stay float32)"),
+    "augment_at_gather": (bool, "store replay frames edge-padded so the random shift is a crop in the "
+                          "replay gather (the same function and draws as shifting the batch; faster)"),
     "videos": (int, "eval points that write a wrist-camera GIF"),
 }
 
@@ -253,6 +256,7 @@ def _agent_config(cfg: RunConfig):
     return DrQV2Config(batch_size=cfg.batch_size, utd=cfg.utd, channels=tuple(cfg.channels),
                        feature_dim=cfg.feature_dim, hidden_dims=tuple(cfg.hidden_dims),
                        conv_impl=cfg.conv_impl, conv_dtype=cfg.conv_dtype,
+                       augment_at_gather=cfg.augment_at_gather,
                        num_expl_frames=cfg.num_expl_frames)
 
 

@@ -38,11 +38,17 @@ class ReplayConfig:
     frame_shape: tuple = (96, 96, 3)      # one RGB frame
     num_streams: int = 1                  # F
     stack: int = 3                        # frames per observation
+    pad: int = 0                          # frames stored edge-padded by this (the aug shift)
+
+    @property
+    def stored_frame_shape(self) -> tuple:
+        h, w, c = self.frame_shape
+        return (h + 2 * self.pad, w + 2 * self.pad, c)
 
 
 @struct.dataclass
 class ReplayState:
-    frames: jnp.ndarray     # (E, C, F, H, W, 3) uint8
+    frames: jnp.ndarray     # (E, C, F, H + 2 pad, W + 2 pad, 3) uint8
     action: jnp.ndarray     # (E, C, A) float32
     reward: jnp.ndarray     # (E, C) float32
     discount: jnp.ndarray   # (E, C) float32
@@ -68,7 +74,7 @@ def init(cfg: ReplayConfig) -> ReplayState:
     e, c, f = cfg.num_envs, cfg.capacity_per_env, cfg.num_streams
     z = lambda *s, dt=jnp.float32: jnp.zeros(s, dt)
     return ReplayState(
-        frames=z(e, c, f, *cfg.frame_shape, dt=jnp.uint8),
+        frames=z(e, c, f, *cfg.stored_frame_shape, dt=jnp.uint8),
         action=z(e, c, cfg.action_dim), reward=z(e, c), discount=z(e, c),
         first=z(e, c, dt=bool), last=z(e, c, dt=bool),
         ep_start=z(e, c, dt=jnp.int32), cur_start=z(e, dt=jnp.int32),
@@ -78,6 +84,9 @@ def init(cfg: ReplayConfig) -> ReplayState:
 def add(state: ReplayState, frames, action, reward, discount, first, last) -> ReplayState:
     """Write one decision of every env: frames (E, F, H, W, 3), action (E, A), rest (E,)."""
     slot = state.pos % state.cfg.capacity_per_env
+    p = state.cfg.pad
+    if p:  # replicate padding once at insert, so a random shift is a plain crop at gather
+        frames = jnp.pad(jnp.asarray(frames), [(0, 0), (0, 0), (p, p), (p, p), (0, 0)], mode="edge")
     first = jnp.asarray(first, bool) | (state.pos == 0)
     cur_start = jnp.where(first, state.pos, state.cur_start)
     put = lambda buf, x: buf.at[:, slot].set(jnp.asarray(x, buf.dtype))
@@ -107,22 +116,42 @@ def _window(state: ReplayState, e, t, nstep: int):
     return valid, k
 
 
-def _stack(state: ReplayState, e, t) -> jnp.ndarray:
-    """Observation of every stream at slot t: (F, S, H, W, 3)."""
+def _stack(state: ReplayState, e, t, shift=None) -> jnp.ndarray:
+    """Observation of every stream at slot t: (F, S, H, W, 3).
+
+    With `cfg.pad` > 0 the frames are stored padded and each stream's stack
+    is cropped at its `shift` (F, 2) offset in [0, 2 pad] (None: the centre,
+    i.e. the unshifted frame): one gather of (H, W, 3) windows, which is the
+    random shift of `augment.random_shift` without a padded copy of the batch.
+    """
     cfg = state.cfg
     f, s = cfg.num_streams, cfg.stack
     slot = t % cfg.capacity_per_env
     streams = jnp.where(state.last[e, slot], 0, jnp.arange(f))           # (F,)
     tau = t * f + streams[:, None] - (s - 1) + jnp.arange(s)[None, :]     # (F, S)
     tau = jnp.maximum(tau, state.ep_start[e, slot] * f)
-    return state.frames[e, (tau // f) % cfg.capacity_per_env, tau % f]
+    rows, cols = (tau // f) % cfg.capacity_per_env, tau % f
+    if not cfg.pad:
+        return state.frames[e, rows, cols]
+    shift = jnp.full((f, 2), cfg.pad, jnp.int32) if shift is None else jnp.asarray(shift, jnp.int32)
+    h, w, c = cfg.frame_shape
+    crop = lambda r, k, sh: jax.lax.dynamic_slice(
+        state.frames, (e, r, k, sh[0], sh[1], 0), (1, 1, 1, h, w, c))[0, 0, 0]
+    per_stream = jax.vmap(crop, in_axes=(0, 0, None))                     # over S
+    return jax.vmap(per_stream)(rows, cols, shift)                        # over F
 
 
-def gather(state: ReplayState, e, t, nstep: int, gamma: float) -> Batch:
-    """n-step transitions starting at absolute slots t of envs e (both (B,))."""
+def gather(state: ReplayState, e, t, nstep: int, gamma: float, shifts=None) -> Batch:
+    """n-step transitions starting at absolute slots t of envs e (both (B,)).
+
+    `shifts` (2, B, F, 2): crop offsets of obs and next obs per stream, for a
+    buffer stored with `cfg.pad` (None: unshifted).
+    """
     cap = state.cfg.capacity_per_env
+    if shifts is None:
+        shifts = jnp.full((2, e.shape[0], state.cfg.num_streams, 2), state.cfg.pad, jnp.int32)
 
-    def one(e, t):
+    def one(e, t, sh_obs, sh_next):
         _, k = _window(state, e, t, nstep)
         i = jnp.arange(nstep)
         live = i < k
@@ -130,10 +159,10 @@ def gather(state: ReplayState, e, t, nstep: int, gamma: float) -> Batch:
         d = state.discount[e, (t + i) % cap]
         ret = jnp.sum(jnp.where(live, gamma ** i * r, 0.0))
         disc = gamma ** k * jnp.prod(jnp.where(live, d, 1.0))
-        return Batch(_stack(state, e, t), state.action[e, t % cap], ret, disc,
-                     _stack(state, e, t + k))
+        return Batch(_stack(state, e, t, sh_obs), state.action[e, t % cap], ret, disc,
+                     _stack(state, e, t + k, sh_next))
 
-    return jax.vmap(one)(e, t)
+    return jax.vmap(one)(e, t, shifts[0], shifts[1])
 
 
 def valid_starts(state: ReplayState, nstep: int) -> jnp.ndarray:
@@ -177,17 +206,18 @@ def sample_indices(state: ReplayState, rng: jax.Array, batch_size: int, nstep: i
 
 
 def sample(state: ReplayState, rng: jax.Array, batch_size: int, nstep: int,
-           gamma: float, cdf: jnp.ndarray | None = None) -> Batch:
-    """A batch of n-step transitions, uniform over valid start slots."""
+           gamma: float, cdf: jnp.ndarray | None = None, shifts=None) -> Batch:
+    """A batch of n-step transitions, uniform over valid start slots
+    (cropped at `shifts`, see `gather`, for a padded buffer)."""
     e, t = sample_indices(state, rng, batch_size, nstep, cdf)
-    return gather(state, e, t, nstep, gamma)
+    return gather(state, e, t, nstep, gamma, shifts)
 
 
 # ----------------------------------------------------------------- sizing
 
 def buffer_bytes(cfg: ReplayConfig) -> int:
     """Device bytes the buffer's arrays take."""
-    per_slot = (cfg.num_streams * int(np.prod(cfg.frame_shape))  # uint8 frames
+    per_slot = (cfg.num_streams * int(np.prod(cfg.stored_frame_shape))  # uint8 frames
                 + 4 * cfg.action_dim + 4 + 4 + 1 + 1 + 4)
     return cfg.num_envs * cfg.capacity_per_env * per_slot + 4 * cfg.num_envs + 4
 
@@ -219,7 +249,7 @@ def check_fits(cfg: ReplayConfig, device=None, fraction: float = 0.9,
         raise MemoryError(
             f"replay buffer needs {need / 2**30:.2f} GiB "
             f"({cfg.num_envs} envs x {cfg.capacity_per_env} slots x "
-            f"{cfg.num_streams} streams x {cfg.frame_shape} uint8 frames) but only "
+            f"{cfg.num_streams} streams x {cfg.stored_frame_shape} uint8 frames) but only "
             f"{available / 2**30:.2f} GiB are free ({fraction:.0%} usable); "
             f"lower capacity_per_env or num_envs")
     return need

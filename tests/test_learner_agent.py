@@ -211,7 +211,7 @@ def test_bf16_conv_runs():
     assert out.params["encoder"]["conv_0"]["kernel"].dtype == jnp.float32
 
 
-@pytest.mark.parametrize("impl", ["im2col", "xla_cpad"])
+@pytest.mark.parametrize("impl", ["im2col", "xla_cpad", "xla_nchw"])
 def test_conv_impls_equal_xla_conv_and_its_gradient(impl):
     """Every conv_impl is the same function of the same params (value and kernel gradient)."""
     from s2p_jax.networks import Encoder
@@ -226,3 +226,24 @@ def test_conv_impls_equal_xla_conv_and_its_gradient(impl):
     assert gb["params"]["conv_0"]["kernel"].shape == (3, 3, 9, 4)
     jax.tree.map(lambda u, v: np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-3), ga, gb)
 
+
+
+@pytest.mark.parametrize("make", [lambda c: s2p_drqv2.make_spec(OBS, config=c),
+                                  lambda c: drqv2.make_spec(OBS, 4, config=c)])
+def test_augment_at_gather_is_the_same_update(make):
+    """Frames stored padded and shifted by the gather give the same update as
+    padding and shifting the sampled batch (same keys, same shifts)."""
+    plain, fused = make(CFG), make(dataclasses.replace(CFG, augment_at_gather=True))
+    assert fused.replay_config(2, 8).pad == CFG.aug_pad and plain.replay_config(2, 8).pad == 0
+    rb_plain, rb_fused = _filled_replay(plain), _filled_replay(fused)
+    assert rb_fused.frames.shape[-3:] == (16 + 8, 16 + 8, 3)
+    um = jax.jit(common.update_many, static_argnums=4)
+    a, ma = um(common.init(jax.random.key(0), plain), rb_plain, jax.random.key(5), 100, 3)
+    b, mb = um(common.init(jax.random.key(0), fused), rb_fused, jax.random.key(5), 100, 3)
+    assert not np.allclose(a.params["encoder"]["conv_0"]["kernel"],
+                           common.init(jax.random.key(0), plain).params["encoder"]["conv_0"]["kernel"])
+    jax.tree.map(lambda u, v: np.testing.assert_allclose(u, v, rtol=1e-5, atol=1e-6), a.params, b.params)
+    jax.tree.map(lambda u, v: np.testing.assert_allclose(u, v, rtol=1e-5, atol=1e-6), ma, mb)
+    wrong = R.init(dataclasses.replace(plain.replay_config(2, 8), pad=2))
+    with pytest.raises(ValueError, match="padded by 2.*aug_pad=4"):
+        um(common.init(jax.random.key(0), plain), wrong, jax.random.key(5), 100, 1)

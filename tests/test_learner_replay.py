@@ -68,12 +68,14 @@ def _frame(e, t, s):
     return f
 
 
-@pytest.mark.parametrize("num_streams,stack,capacity", [(2, 3, 9), (1, 3, 7), (2, 3, 64), (3, 4, 11)])
-def test_windows_boundaries_wrap_stacks(num_streams, stack, capacity):
+@pytest.mark.parametrize("num_streams,stack,capacity,pad",
+                         [(2, 3, 9, 0), (1, 3, 7, 0), (2, 3, 64, 0), (3, 4, 11, 0), (2, 3, 9, 1)])
+def test_windows_boundaries_wrap_stacks(num_streams, stack, capacity, pad):
+    """pad > 0: frames stored edge-padded; the gather's crops equal np.pad + crop."""
     rng = np.random.default_rng(num_streams * 100 + capacity)
     num_envs, nstep = 2, 3
     cfg = R.ReplayConfig(num_envs=num_envs, capacity_per_env=capacity, action_dim=3,
-                         frame_shape=(2, 2, 3), num_streams=num_streams, stack=stack)
+                         frame_shape=(2, 2, 3), num_streams=num_streams, stack=stack, pad=pad)
     total = 40
     rows = _stream(rng, num_envs, total, num_streams)
     refs = [_reference_obs(r, num_streams, stack) for r in rows]
@@ -116,6 +118,15 @@ def test_windows_boundaries_wrap_stacks(num_streams, stack, capacity):
         es = jnp.array([s[0] for s in starts])
         ts = jnp.array([s[1] for s in starts])
         b = jax.device_get(gather(state, es, ts, nstep, GAMMA))
+        if pad:
+            shifts = rng.integers(0, 2 * pad + 1, (2, len(starts), num_streams, 2))
+            bs = jax.device_get(gather(state, es, ts, nstep, GAMMA, jnp.asarray(shifts)))
+            crop = lambda x, sh: np.pad(x, [(0, 0), (pad, pad), (pad, pad), (0, 0)], mode="edge")[
+                :, sh[0]:sh[0] + 2, sh[1]:sh[1] + 2]
+            for j in range(len(starts)):
+                for s in range(num_streams):
+                    np.testing.assert_array_equal(bs.obs[j, s], crop(b.obs[j, s], shifts[0, j, s]))
+                    np.testing.assert_array_equal(bs.next_obs[j, s], crop(b.next_obs[j, s], shifts[1, j, s]))
         for j, (e, u, k) in enumerate(starts):
             ret = sum(GAMMA ** i * rows[e][u + i]["reward"] for i in range(k))
             disc = GAMMA ** k * np.prod([rows[e][u + i]["discount"] for i in range(k)])

@@ -51,6 +51,7 @@ class DrQV2Config:
     num_q: int = 2                                      # Q heads per stream
     conv_dtype: str = "float32"                         # "bfloat16" to measure
     conv_impl: str = "xla"                              # "im2col": fast in lax.scan on CPU
+    augment_at_gather: bool = False                     # store frames padded; shift = crop at sample
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,7 +74,8 @@ class AgentSpec:
         return replay_lib.ReplayConfig(
             num_envs=num_envs, capacity_per_env=capacity_per_env,
             action_dim=self.action_dim, frame_shape=tuple(self.obs_shape[1:]),
-            num_streams=self.num_streams, stack=self.obs_shape[0])
+            num_streams=self.num_streams, stack=self.obs_shape[0],
+            pad=self.config.aug_pad if self.config.augment_at_gather else 0)
 
 
 @struct.dataclass
@@ -229,11 +231,18 @@ def update(state: AgentState, batch: replay_lib.Batch, rng, step):
     encoder (no grad) and the current actor; the actor step uses the features
     computed before the critic step (detached) and the updated critic.
     """
+    c = state.spec.config
+    k_aug, k_aug2, k_tgt, k_act = jax.random.split(rng, 4)
+    batch = batch._replace(obs=augment_obs(k_aug, batch.obs, c.aug_pad),
+                           next_obs=augment_obs(k_aug2, batch.next_obs, c.aug_pad))
+    return learn(state, batch, k_tgt, k_act, step)
+
+
+def learn(state: AgentState, batch: replay_lib.Batch, k_tgt, k_act, step):
+    """`update` after augmentation: batch obs are already shifted."""
     spec, c = state.spec, state.spec.config
     opt = optax.adam(c.lr)
-    k_aug, k_aug2, k_tgt, k_act = jax.random.split(rng, 4)
-    obs = augment_obs(k_aug, batch.obs, c.aug_pad)
-    next_obs = augment_obs(k_aug2, batch.next_obs, c.aug_pad)
+    obs, next_obs = batch.obs, batch.next_obs
     std = linear_schedule(c.stddev_schedule, step)
     actions = split_action(spec, batch.action)
 
@@ -270,14 +279,31 @@ def update(state: AgentState, batch: replay_lib.Batch, rng, step):
 
 def update_many(state: AgentState, replay: replay_lib.ReplayState, rng, step,
                 num_updates: int):
-    """lax.scan of (sample -> update) num_updates times; metrics averaged."""
+    """lax.scan of (sample -> update) num_updates times; metrics averaged.
+
+    A buffer stored padded (`augment_at_gather`) gets the random shift as a
+    crop inside the replay gather: the same shifts and the same function as
+    `update`'s augmentation of an unpadded batch (tested), one pass less.
+    """
     c = state.spec.config
     cdf = replay_lib.start_cdf(replay, c.nstep)      # the buffer is fixed during the scan
+    pad = replay.cfg.pad
+    if pad not in (0, c.aug_pad):
+        raise ValueError(f"replay frames padded by {pad}; the agent shifts by aug_pad="
+                         f"{c.aug_pad}: use a buffer from spec.replay_config (pad 0 or {c.aug_pad})")
+    b, f = c.batch_size, state.spec.num_streams
 
     def body(s, key):
         k_s, k_u = jax.random.split(key)
-        batch = replay_lib.sample(replay, k_s, c.batch_size, c.nstep, c.gamma, cdf)
-        return update(s, batch, k_u, step)
+        if not pad:
+            batch = replay_lib.sample(replay, k_s, b, c.nstep, c.gamma, cdf)
+            return update(s, batch, k_u, step)
+        # the same keys and draws as `update`'s augment_obs, applied as crops at gather
+        k_aug, k_aug2, k_tgt, k_act = jax.random.split(k_u, 4)
+        shifts = jnp.stack([augment.shifts_for(k, b * f, pad).reshape(b, f, 2)
+                            for k in (k_aug, k_aug2)])
+        batch = replay_lib.sample(replay, k_s, b, c.nstep, c.gamma, cdf, shifts)
+        return learn(s, batch, k_tgt, k_act, step)
 
     state, metrics = jax.lax.scan(body, state, jax.random.split(rng, num_updates))
     return state, jax.tree.map(jnp.mean, metrics)
