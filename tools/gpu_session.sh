@@ -30,12 +30,12 @@ for s in $sections; do
     cpad)  # the channel-padded first layer against the baseline, same call
       echo "== learner, conv_impl xla vs xla_cpad"; timeout 200 python -m experiments.bench learner \
         --agents s2p,drqv2 --conv_impl xla,xla_cpad --conv_dtype float32,bfloat16 --no_flops 2>&1 | grep -v warp ;;
-    variants)  # issue 4: conv impls x augment-at-gather (f32), bf16 of two, DrQ-v2 with the gather
-      echo "== learner variants"; timeout 260 python -m experiments.bench learner --agents s2p \
+    variants)  # issue 4: conv impls x augment-at-gather (f32), bf16 of two, DrQ-v2 with the gather; each in what is left of 575 s
+      echo "== learner variants"; timeout $((575 - SECONDS)) python -m experiments.bench learner --agents s2p \
         --conv_impl xla,xla_cpad,xla_nchw --augment_at_gather off,on --no_flops 2>&1 | grep -v warp
-      timeout 70 python -m experiments.bench learner --agents s2p --conv_impl xla,xla_cpad \
+      timeout $((575 - SECONDS)) python -m experiments.bench learner --agents s2p --conv_impl xla,xla_cpad \
         --conv_dtype bfloat16 --augment_at_gather on --no_flops 2>&1 | grep -v warp | tail -2
-      timeout 70 python -m experiments.bench learner --agents drqv2 --conv_impl xla \
+      timeout $((575 - SECONDS)) python -m experiments.bench learner --agents drqv2 --conv_impl xla \
         --augment_at_gather off,on --no_flops 2>&1 | grep -v warp | tail -2 ;;
     control)  # the paper-reward trapezoid run at this commit (docs/learning.md), cut at the call limit
       echo "== paper-reward control"; python tools/gpu_runs.py --out "$out" --tag control --commit "${COMMIT:-unknown}" \
@@ -52,7 +52,7 @@ for s in $sections; do
     train) echo "== train"; timeout 200 python -m experiments.bench train --task=trapezoid --num_envs=64 \
       --num_seeds=1 2>&1 | grep -v warp ;;
     seeds)  # issue 5: five vmapped seeds against one, the full loop only
-      echo "== seed scaling"; for n in 1 5; do timeout $((590 - SECONDS)) python -m experiments.bench train \
+      echo "== seed scaling"; for n in 1 5; do timeout $((${SEEDS_END:-590} - SECONDS)) python -m experiments.bench train \
         --task=trapezoid --num_envs=64 --num_seeds=$n --loop_only --repeats 2 ${SEEDS_ARGS:-} 2>&1 | grep -v warp; done ;;
     sweep) echo "== physics sweep"; timeout 400 python -m experiments.physics_sweep --tasks x_shape rj45 \
       --episodes 128 --num_envs 4096 2>&1 | grep -v warp ;;
