@@ -31,11 +31,11 @@ for s in $sections; do
       echo "== learner, conv_impl xla vs xla_cpad"; timeout 200 python -m experiments.bench learner \
         --agents s2p,drqv2 --conv_impl xla,xla_cpad --conv_dtype float32,bfloat16 --no_flops 2>&1 | grep -v warp ;;
     variants)  # issue 4: conv impls x augment-at-gather (f32), bf16 of two, DrQ-v2 with the gather; each in what is left of 575 s
-      echo "== learner variants"; timeout $((575 - SECONDS)) python -m experiments.bench learner --agents s2p \
+      echo "== learner variants"; timeout $((${VARIANTS_END:-575} - SECONDS)) python -m experiments.bench learner --agents s2p \
         --conv_impl xla,xla_cpad,xla_nchw --augment_at_gather off,on --no_flops 2>&1 | grep -v warp
-      timeout $((575 - SECONDS)) python -m experiments.bench learner --agents s2p --conv_impl xla,xla_cpad \
+      timeout $((${VARIANTS_END:-575} - SECONDS)) python -m experiments.bench learner --agents s2p --conv_impl xla,xla_cpad \
         --conv_dtype bfloat16 --augment_at_gather on --no_flops 2>&1 | grep -v warp | tail -2
-      timeout $((575 - SECONDS)) python -m experiments.bench learner --agents drqv2 --conv_impl xla \
+      timeout $((${VARIANTS_END:-575} - SECONDS)) python -m experiments.bench learner --agents drqv2 --conv_impl xla \
         --augment_at_gather off,on --no_flops 2>&1 | grep -v warp | tail -2 ;;
     control)  # the paper-reward trapezoid run at this commit (docs/learning.md), cut at the call limit
       echo "== paper-reward control"; python tools/gpu_runs.py --out "$out" --tag control --commit "${COMMIT:-unknown}" \
