@@ -135,7 +135,7 @@ def main(argv=None):
     p.add_argument("--agents", default="s2p,drqv2")
     p.add_argument("--conv_dtype", default="float32", help="comma list: float32,bfloat16")
     p.add_argument("--conv_impl", default="auto",
-                   help="comma list: xla | xla_cpad | im2col | auto (im2col on CPU, else xla)")
+                   help="comma list: xla | im2col | auto (im2col on CPU, else xla)")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--res", type=int, default=96)
     p.add_argument("--updates", type=int, default=50)

@@ -84,7 +84,7 @@ class RunConfig:
     hidden_dims: tuple = (1024, 1024)
     conv_impl: str = "xla"
     conv_dtype: str = "float32"
-    augment_at_gather: bool = False
+    augment_at_gather: bool = True
     videos: int = 4
     logdir: str = ""
 
@@ -119,8 +119,7 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "max_episode_steps": (int, "env steps per episode"),
     "image_size": (int, "wrist-camera image side in pixels"),
     "feature_dim": (int, "actor/critic trunk width"),
-    "conv_impl": (str, "encoder conv: xla (GPU), xla_cpad (xla, input channels padded to a multiple "
-                  "of 8), xla_nchw (xla on channel-major activations) or im2col (fast in lax.scan on CPU)"),
+    "conv_impl": (str, "encoder conv: xla (GPU) or im2col (fast in lax.scan on CPU)"),
     "conv_dtype": (str, "encoder conv compute dtype: float32 (the paper) or bfloat16 (faster on GPU; "
                    "params, optimiser and heads stay float32)"),
     "augment_at_gather": (bool, "store replay frames edge-padded so the random shift is a crop in the "

@@ -23,23 +23,18 @@ def _dense(features: int, name: str | None = None) -> nn.Dense:
     return nn.Dense(features, kernel_init=_linear_init, bias_init=_zeros, name=name)
 
 
-CONV_IMPLS = ("xla", "xla_cpad", "xla_nchw", "im2col")
+CONV_IMPLS = ("xla", "im2col")
 
 
 class Conv3x3S2(nn.Module):
     """Conv 3x3, stride 2, pad 1 (params named and shaped as nn.Conv's).
 
-    impl "xla": lax.conv_general_dilated (cuDNN on GPU). impl "xla_cpad": the
-    same, with the input channels (and the kernel's) zero-padded to a multiple
-    of 8, so the 9-channel first layer can use tensor-core kernels (the
-    profile in docs/benchmarks.md shows generic ones); zero channels add
-    nothing, so the function and the params are the same. impl "xla_nchw":
-    the same conv on channel-major (N, C, H, W) activations (the Encoder
-    transposes once at each end), to let cuDNN skip its layout conversions
-    on the 9-channel input; same params, same function. impl "im2col": nine
+    impl "xla": lax.conv_general_dilated (cuDNN on GPU). impl "im2col": nine
     strided slices + one matmul; same function and params, but its gradient
     stays fast inside lax.scan on XLA:CPU, where the conv gradient is ~10x
-    slower inside a loop body than outside (measured, jax 0.10.2).
+    slower inside a loop body than outside (measured, jax 0.10.2). Channel-
+    padded and NCHW variants of "xla" were measured on an H100 and removed
+    (docs/benchmarks.md).
     """
 
     features: int
@@ -48,24 +43,15 @@ class Conv3x3S2(nn.Module):
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
-        cin = x.shape[1] if self.impl == "xla_nchw" else x.shape[-1]
+        cin = x.shape[-1]
         k = self.param("kernel", _conv_init, (3, 3, cin, self.features), jnp.float32)
         b = self.param("bias", _zeros, (self.features,), jnp.float32)
         dtype = jnp.dtype(self.dtype)
         x, k = x.astype(dtype), k.astype(dtype)
-        if self.impl == "xla_cpad" and cin % 8:
-            extra = 8 - cin % 8
-            x = jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, extra)))
-            k = jnp.pad(k, ((0, 0), (0, 0), (0, extra), (0, 0)))
-        if self.impl in ("xla", "xla_cpad"):
+        if self.impl == "xla":
             y = jax.lax.conv_general_dilated(
                 x, k, window_strides=(2, 2), padding=((1, 1), (1, 1)),
                 dimension_numbers=("NHWC", "HWIO", "NHWC"))
-        elif self.impl == "xla_nchw":
-            y = jax.lax.conv_general_dilated(
-                x, k, window_strides=(2, 2), padding=((1, 1), (1, 1)),
-                dimension_numbers=("NCHW", "HWIO", "NCHW"))
-            return y + b.astype(dtype)[:, None, None]
         elif self.impl == "im2col":
             h, w = x.shape[1], x.shape[2]
             ho, wo = (h - 1) // 2 + 1, (w - 1) // 2 + 1
@@ -95,17 +81,11 @@ class Encoder(nn.Module):
     def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
         *batch, s, h, w, c = obs.shape
         x = obs.reshape((-1, s, h, w, c))
-        nchw = self.conv_impl == "xla_nchw"
-        if nchw:
-            x = jnp.moveaxis(x, 4, 2).reshape((-1, s * c, h, w))  # (B, S*3, H, W)
-        else:
-            x = jnp.moveaxis(x, 1, 3).reshape((-1, h, w, s * c))  # (B, H, W, S*3)
+        x = jnp.moveaxis(x, 1, 3).reshape((-1, h, w, s * c))  # (B, H, W, S*3)
         x = x.astype(jnp.float32) / 255.0 - 0.5
         for i, ch in enumerate(self.channels):
             x = nn.relu(Conv3x3S2(ch, self.conv_dtype, self.conv_impl, name=f"conv_{i}")(x))
         x = x.astype(jnp.float32)
-        if nchw:
-            x = jnp.moveaxis(x, 1, 3)                             # flatten as NHWC: same features
         return x.reshape((*batch, -1))
 
 

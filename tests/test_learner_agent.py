@@ -211,7 +211,7 @@ def test_bf16_conv_runs():
     assert out.params["encoder"]["conv_0"]["kernel"].dtype == jnp.float32
 
 
-@pytest.mark.parametrize("impl", ["im2col", "xla_cpad", "xla_nchw"])
+@pytest.mark.parametrize("impl", ["im2col"])
 def test_conv_impls_equal_xla_conv_and_its_gradient(impl):
     """Every conv_impl is the same function of the same params (value and kernel gradient)."""
     from s2p_jax.networks import Encoder
@@ -233,7 +233,8 @@ def test_conv_impls_equal_xla_conv_and_its_gradient(impl):
 def test_augment_at_gather_is_the_same_update(make):
     """Frames stored padded and shifted by the gather give the same update as
     padding and shifting the sampled batch (same keys, same shifts)."""
-    plain, fused = make(CFG), make(dataclasses.replace(CFG, augment_at_gather=True))
+    plain = make(dataclasses.replace(CFG, augment_at_gather=False))
+    fused = make(dataclasses.replace(CFG, augment_at_gather=True))
     assert fused.replay_config(2, 8).pad == CFG.aug_pad and plain.replay_config(2, 8).pad == 0
     rb_plain, rb_fused = _filled_replay(plain), _filled_replay(fused)
     assert rb_fused.frames.shape[-3:] == (16 + 8, 16 + 8, 3)

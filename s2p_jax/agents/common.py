@@ -51,7 +51,7 @@ class DrQV2Config:
     num_q: int = 2                                      # Q heads per stream
     conv_dtype: str = "float32"                         # "bfloat16" to measure
     conv_impl: str = "xla"                              # "im2col": fast in lax.scan on CPU
-    augment_at_gather: bool = False                     # store frames padded; shift = crop at sample
+    augment_at_gather: bool = True                      # store frames padded; shift = crop at gather (faster, same function)
 
 
 @dataclasses.dataclass(frozen=True)
