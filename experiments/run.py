@@ -207,9 +207,12 @@ def _load_config(logdir: str) -> dict:
         raise validate.UsageError(f"--resume: no run in {logdir} (missing config.json)")
     try:
         with open(path) as fh:
-            return json.load(fh)["run"]
+            saved = json.load(fh)["run"]
     except (ValueError, KeyError) as e:
         raise validate.UsageError(f"--resume: {path} is unreadable ({e})") from None
+    # runs saved before the field existed stored unpadded replay frames
+    saved.setdefault("augment_at_gather", False)
+    return saved
 
 
 def _validate(cfg: RunConfig) -> None:

@@ -6,6 +6,7 @@ the persistent compilation cache makes re-runs fast).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -167,3 +168,16 @@ def test_sigterm_checkpoints_then_resume_matches(runs, tmp_path):
     assert "resume with --resume" in err
     run.main(["--resume", f"--logdir={d}", "--no_progress"])
     assert _stable(_lines(d)) == _stable(_lines(runs["full"]))
+
+
+def test_resume_of_a_run_saved_before_augment_at_gather_keeps_unpadded_frames(tmp_path):
+    """A config.json without the field (older runs) resumes with the replay layout it was saved with."""
+    cfg, _ = run.resolve(TINY + [f"--logdir={tmp_path}/new"])
+    assert cfg.augment_at_gather                      # the default now: frames stored padded
+    saved = {k: v for k, v in json.loads(json.dumps(
+        dataclasses.asdict(cfg))).items() if k != "augment_at_gather"}
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "config.json").write_text(json.dumps({"run": saved}))
+    resumed, _ = run.resolve(["--resume", f"--logdir={old}", "--no_progress"])
+    assert resumed.augment_at_gather is False and resumed.task == cfg.task
