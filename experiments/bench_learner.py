@@ -84,17 +84,17 @@ def _replay(spec, num_envs=2, slots=64, seed=0):
 def bench_one(agent: str, conv_dtype: str, conv_impl: str, batch: int, res: int,
               updates: int, repeats: int, precision: str = "default",
               profile_dir: str | None = None, flops: bool = True,
-              augment_at_gather: bool | None = None) -> dict:
+              augment_at_gather: bool | None = None, num_seeds: int = 1) -> dict:
     """Time one config; `precision` is jax_default_matmul_precision for f32
     convs and dots ('default' = the backend's choice, TF32 on recent GPUs)."""
     with (contextlib.nullcontext() if precision == "default"
           else jax.default_matmul_precision(precision)):
         return _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, precision,
-                          profile_dir, flops, augment_at_gather)
+                          profile_dir, flops, augment_at_gather, num_seeds)
 
 
 def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, precision, profile_dir,
-               flops, augment_at_gather):
+               flops, augment_at_gather, num_seeds):
     cfg = dataclasses.replace(common.DrQV2Config(), batch_size=batch, conv_dtype=conv_dtype,
                               conv_impl=conv_impl)
     if augment_at_gather is not None:
@@ -103,13 +103,19 @@ def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, preci
     state = common.init(jax.random.key(0), spec)
     rb = _replay(spec)
     step = jnp.int32(10_000)
+    flops = count_flops(spec, state, rb) if flops else float("nan")
 
-    many = jax.jit(common.update_many, static_argnums=4, donate_argnums=0)
+    many = common.update_many
+    if num_seeds > 1:   # as the train loop: per-seed agent and replay, vmapped (flops stay per seed)
+        stack = lambda x: jnp.broadcast_to(x, (num_seeds, *x.shape))
+        state = jax.vmap(lambda k: common.init(k, spec))(jax.random.split(jax.random.key(0), num_seeds))
+        rb = jax.tree.map(stack, rb)
+        vm = jax.vmap(common.update_many, in_axes=(0, 0, 0, None, None))
+        many = lambda st, r, k, s, n: vm(st, r, jax.random.split(k, num_seeds), s, n)
+    many = jax.jit(many, static_argnums=4, donate_argnums=0)
     t0 = time.perf_counter()
     compiled = many.lower(state, rb, jax.random.key(1), step, updates).compile()
     compile_s = time.perf_counter() - t0
-
-    flops = count_flops(spec, state, rb) if flops else float("nan")
 
     state, m = compiled(state, rb, jax.random.key(4), step)       # warm-up
     jax.block_until_ready((state, m))
@@ -118,16 +124,17 @@ def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, preci
         t0 = time.perf_counter()
         state, m = compiled(state, rb, jax.random.key(5 + r), step)
         jax.block_until_ready((state, m))
-        times.append((time.perf_counter() - t0) / updates)
+        times.append((time.perf_counter() - t0) / updates)   # per (vmapped) update
     ms = 1e3 * statistics.median(times)
     if profile_dir:
         with jax.profiler.trace(profile_dir):
             state, m = compiled(state, rb, jax.random.key(99), step)
             jax.block_until_ready((state, m))
     return dict(agent=agent, conv_dtype=conv_dtype, conv_impl=conv_impl, precision=precision,
-                augment_at_gather=cfg.augment_at_gather,
-                batch=batch, res=res, updates=updates, ms=ms, gflop=flops / 1e9, tflops=flops / (ms * 1e-3) / 1e12,
-                compile_s=compile_s, finite=bool(np.isfinite(float(m["critic_loss"]))))
+                augment_at_gather=cfg.augment_at_gather, num_seeds=num_seeds,
+                batch=batch, res=res, updates=updates, ms=ms, gflop=flops / 1e9,
+                tflops=num_seeds * flops / (ms * 1e-3) / 1e12,
+                compile_s=compile_s, finite=bool(np.isfinite(np.asarray(m["critic_loss"])).all()))
 
 
 def main(argv=None):
@@ -149,6 +156,9 @@ def main(argv=None):
     p.add_argument("--augment_at_gather", default="default",
                    help="comma list of default | on | off: the random shift as a crop in the replay "
                         "gather (frames stored padded) or on the sampled batch")
+    p.add_argument("--num_seeds", default="1",
+                   help="comma list: seeds vmapped in one update (per-seed agent and replay, as the "
+                        "train loop); ms is per vmapped update, TFLOP/s counts all seeds")
     p.add_argument("--no_flops", action="store_true",
                    help="skip the FLOP count (an XLA:CPU compile per config)")
     p.add_argument("--quick", action="store_true", help="2 updates x 1 repeat (CPU smoke run)")
@@ -164,22 +174,23 @@ def main(argv=None):
     for g in a.augment_at_gather.split(","):
         if g not in gathers:
             p.error(f"--augment_at_gather {g!r}: use default, on or off")
-    hdr = f"{'agent':6} {'conv':9} {'impl':8} {'gather':6} {'precision':13} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
+    hdr = f"{'agent':6} {'seeds':>5} {'conv':9} {'impl':8} {'gather':6} {'precision':13} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
     print(hdr)
     print("-" * len(hdr))
     rows = []
     for agent in a.agents.split(","):
         for impl in impls:
             for dt in a.conv_dtype.split(","):
-                for prec, g in [(x, y) for x in a.precision.split(",")
-                                for y in a.augment_at_gather.split(",")]:
-                    pdir = (os.path.join(a.profile, f"{agent}_{impl}_{dt}_{prec}_{g}")
-                            if a.profile else None)
+                for prec, g, ns in [(x, y, int(z)) for x in a.precision.split(",")
+                                    for y in a.augment_at_gather.split(",")
+                                    for z in a.num_seeds.split(",")]:
+                    pdir = (os.path.join(a.profile, f"{agent}_{impl}_{dt}_{prec}_{g}"
+                                         + (f"_x{ns}" if ns > 1 else "")) if a.profile else None)
                     r = bench_one(agent, dt, impl, a.batch, a.res, a.updates, a.repeats, prec,
-                                  pdir, not a.no_flops, gathers[g])
+                                  pdir, not a.no_flops, gathers[g], ns)
                     rows.append(r)
                     gather = "on" if r["augment_at_gather"] else "off"
-                    print(f"{r['agent']:6} {r['conv_dtype']:9} {r['conv_impl']:8} {gather:6} {prec:13} "
+                    print(f"{r['agent']:6} {ns:5d} {r['conv_dtype']:9} {r['conv_impl']:8} {gather:6} {prec:13} "
                           f"{r['ms']:9.2f} {r['gflop']:10.2f} {r['tflops']:8.3f} {r['compile_s']:9.1f}"
                           + ("" if r["finite"] else "  (non-finite loss!)"), flush=True)
                     if pdir:

@@ -96,3 +96,11 @@ def test_bench_train_loop_only_reports_throughput_and_a_60k_projection(capsys):
     printed = capsys.readouterr().out
     assert out["loop_s"] > 0 and out["fps"] > 0 and out["first_chunk_s"] > out["loop_s"]
     assert "60K frames per seed, projected:" in printed and "| part" not in printed
+
+
+def test_learner_bench_vmaps_seeds_with_their_own_state(capsys):
+    """`--num_seeds 1,2`: one row per seed count; the 2-seed update runs per-seed states."""
+    rows = bench_learner.main(["--agents", "drqv2", "--quick", "--batch", "4", "--res", "16",
+                               "--num_seeds", "1,2", "--no_flops"])
+    assert [r["num_seeds"] for r in rows] == [1, 2] and all(r["finite"] and r["ms"] > 0 for r in rows)
+    assert "seeds" in capsys.readouterr().out
