@@ -47,6 +47,7 @@ def main(argv=None):
     p.add_argument("--image_size", type=int, default=None)
     p.add_argument("--conv_impl", default=None, help="[default: the preset's]")
     p.add_argument("--augment_at_gather", default=None, choices=("on", "off"), help="[default: the preset's]")
+    p.add_argument("--seed_updates", default=None, choices=("vmap", "map"), help="[default: the preset's]")
     p.add_argument("--chunk_iters", type=int, default=10, help="vector steps per timed chunk")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--loop_only", action="store_true",
@@ -57,7 +58,7 @@ def main(argv=None):
     if args.augment_at_gather is not None:
         args.augment_at_gather = args.augment_at_gather == "on"
     for k in ("task", "method", "num_envs", "num_seeds", "utd", "batch_size", "image_size",
-              "conv_impl", "augment_at_gather"):
+              "conv_impl", "augment_at_gather", "seed_updates"):
         if getattr(args, k) is not None:
             values[k] = getattr(args, k)
     fields = {f.name for f in dataclasses.fields(run.RunConfig)}
@@ -71,7 +72,8 @@ def main(argv=None):
     b = run.build(cfg)
     print(f"device {jax.devices()[0]}, {cfg.task}/{cfg.method}, {cfg.num_envs} envs x {cfg.num_seeds} seeds, "
           f"{cfg.image_size}px, UTD {cfg.utd} ({b.train_config.updates_per_iter} updates of batch "
-          f"{cfg.batch_size} per vector step), {fpd} env steps per decision", flush=True)
+          f"{cfg.batch_size} per vector step), {fpd} env steps per decision, seed updates "
+          f"{cfg.seed_updates}, shift at {'gather' if cfg.augment_at_gather else 'batch'}", flush=True)
 
     t0 = time.perf_counter()
     st = b.init(train.seed_keys(0, cfg.num_seeds))

@@ -85,6 +85,7 @@ class RunConfig:
     conv_impl: str = "xla"
     conv_dtype: str = "float32"
     augment_at_gather: bool = True
+    seed_updates: str = "vmap"
     videos: int = 4
     logdir: str = ""
 
@@ -124,6 +125,8 @@ FLAGS: dict[str, tuple[Any, str]] = {
                    "params, optimiser and heads stay float32)"),
     "augment_at_gather": (bool, "store replay frames edge-padded so the random shift is a crop in the "
                           "replay gather (the same function and draws as shifting the batch; faster)"),
+    "seed_updates": (str, "how the updates of --num_seeds seeds run: vmap (one batched program; the "
+                     "convs become grouped convs) or map (one seed after another, dense convs); same results"),
     "videos": (int, "eval points that write a wrist-camera GIF"),
 }
 
@@ -227,6 +230,7 @@ def _validate(cfg: RunConfig) -> None:
     validate.num_envs(cfg.num_envs, 1 if ndev == 1 or cfg.num_seeds % ndev == 0 else ndev)
     validate.nonnegative_float("reach_orientation_scale", cfg.reach_orientation_scale)
     validate.choice("conv_impl", cfg.conv_impl, CONV_IMPLS)
+    validate.choice("seed_updates", cfg.seed_updates, train.SEED_UPDATES)
     validate.choice("conv_dtype", cfg.conv_dtype, ("float32", "bfloat16"))
     validate.int_range("image_size", cfg.image_size, 8, 512)
     if cfg.action_repeat is not None:
@@ -333,7 +337,8 @@ def build(cfg: RunConfig) -> Built:
                              chunk_iters=chunk_iters(cfg, fpd), utd=cfg.utd,
                              warmup_frames=cfg.warmup_frames, capacity_per_env=_capacity(cfg, scheme),
                              eval_episodes=cfg.eval_episodes,
-                             terminal_on_success=cfg.terminal_on_success)
+                             terminal_on_success=cfg.terminal_on_success,
+                             seed_updates=cfg.seed_updates)
     agent = importlib.import_module(METHODS[cfg.method].agent)
     shardings = None
     if len(jax.devices()) > 1:

@@ -60,6 +60,9 @@ class EnvFns:
     diagnostics: Callable | None = None
 
 
+SEED_UPDATES = ("vmap", "map")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Static shape of the compiled loop (changing any field recompiles)."""
@@ -76,6 +79,11 @@ class TrainConfig:
     # staged reward, no bootstrap makes hovering just short of completion worth
     # more than completing (4.96 per step forever vs 10 once; seen on the toy task).
     terminal_on_success: bool = False
+    # How the UTD updates run over the seed axis. "vmap": one batched program;
+    # the per-seed conv kernels make every conv a grouped conv
+    # (feature_group_count = num_seeds). "map": lax.map, one seed's updates
+    # after another, each with the dense convs of a 1-seed run. Same results.
+    seed_updates: str = "vmap"
 
     @property
     def updates_per_iter(self) -> int:
@@ -124,6 +132,8 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
     if tuple(spec.action_dims) != tuple(env.action_dims):
         raise ValueError(f"agent action dims {spec.action_dims} != env's {env.action_dims}")
     n_warm = warmup_iters(env, spec, config)
+    if config.seed_updates not in SEED_UPDATES:
+        raise ValueError(f"seed_updates {config.seed_updates!r}: use one of {', '.join(SEED_UPDATES)}")
     v_reset = jax.vmap(env.reset)
     v_auto_reset = jax.vmap(env.auto_reset)
     v_success = jax.vmap(env.success)
@@ -209,6 +219,14 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
         a, m = agent.update_many(s.agent, s.replay, key, s.frames, config.updates_per_iter)
         return s.replace(agent=a), m
 
+    def update_seeds(seeds, keys):
+        if config.seed_updates == "map":   # the replay goes in as xs only: no copy of it comes out
+            agents, m = jax.lax.map(
+                lambda a: agent.update_many(a[0], a[1], a[3], a[2], config.updates_per_iter),
+                (seeds.agent, seeds.replay, seeds.frames, keys))
+            return seeds.replace(agent=agents), m
+        return jax.vmap(update_seed)(seeds, keys)
+
     def reset_last(seeds, last):
         return jax.vmap(lambda s, l: s.replace(env=_where(l, v_auto_reset(s.env), s.env)))(seeds, last)
 
@@ -218,9 +236,9 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
         # ended; outside the seed vmap so the predicate stays unbatched.
         seeds = jax.lax.cond(jnp.any(last), reset_last, lambda x, _: x, seeds, last)
         it = ts.iteration + 1
-        m_shape = jax.eval_shape(lambda x, k: jax.vmap(update_seed)(x, k)[1], seeds, k_upd)
+        m_shape = jax.eval_shape(lambda x, k: update_seeds(x, k)[1], seeds, k_upd)
         zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), m_shape)
-        seeds, m = jax.lax.cond(it >= n_warm, lambda x: jax.vmap(update_seed)(x, k_upd),
+        seeds, m = jax.lax.cond(it >= n_warm, lambda x: update_seeds(x, k_upd),
                                 lambda x: (x, zeros), seeds)
         stats["updated"] = jnp.broadcast_to(it >= n_warm, stats["episodes"].shape)
         return TrainState(seeds=seeds, iteration=it), (stats, m)

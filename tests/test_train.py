@@ -96,6 +96,22 @@ def test_warmup_then_utd_updates(fns):
     assert not np.allclose(m1["critic_loss"][0], m1["critic_loss"][1])  # seeds differ
 
 
+def test_seed_updates_map_equals_vmap(fns):
+    """lax.map over seeds (dense convs per seed) is the same loop as vmap (grouped convs)."""
+    init, run_chunk, _ = fns
+    _, run_map, _ = train.make_train(ENV, common, SPEC, dataclasses.replace(TCFG, seed_updates="map"))
+    a = b = jax.jit(init)(train.seed_keys(0, 2))
+    for _ in range(2):
+        a, ma = run_chunk(jax.tree.map(jnp.copy, a))
+        b, mb = run_map(jax.tree.map(jnp.copy, b))
+    assert (_host(mb)["updates"] > 0).all()
+    jax.tree.map(lambda u, v: np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-5), _host(ma), _host(mb))
+    jax.tree.map(lambda u, v: np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-5),
+                 a.seeds.agent.params, b.seeds.agent.params)
+    with pytest.raises(ValueError, match="seed_updates 'pmap'"):
+        train.make_train(ENV, common, SPEC, dataclasses.replace(TCFG, seed_updates="pmap"))
+
+
 def test_chunk_has_no_host_transfers(fns):
     init, run_chunk, evaluate = fns
     st = jax.jit(init)(train.seed_keys(1, 2))

@@ -47,8 +47,9 @@ for s in $sections; do
     seeds)  # issue 5: five vmapped seeds against one, the full loop only
       echo "== learner seed scaling"; timeout 150 python -m experiments.bench learner --agents s2p \
         --num_seeds 1,3,5 --no_flops 2>&1 | grep -v warp
-      echo "== loop seed scaling"; for n in 1 5; do timeout $((${SEEDS_END:-590} - SECONDS)) python -m experiments.bench train \
-        --task=trapezoid --num_envs=64 --num_seeds=$n --loop_only --chunk_iters 5 --repeats 2 ${SEEDS_ARGS:-} 2>&1 | grep -v warp; done ;;
+      echo "== loop seed scaling"; for c in "1 vmap" "5 vmap" "5 map"; do set -- $c
+        timeout $((${SEEDS_END:-590} - SECONDS)) python -m experiments.bench train --task=trapezoid --num_envs=64 \
+          --num_seeds=$1 --seed_updates=$2 --loop_only --chunk_iters 5 --repeats 2 ${SEEDS_ARGS:-} 2>&1 | grep -v warp; done ;;
     sweep) echo "== physics sweep"; timeout 400 python -m experiments.physics_sweep --tasks x_shape rj45 \
       --episodes 128 --num_envs 4096 2>&1 | grep -v warp ;;
   esac
