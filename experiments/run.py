@@ -231,6 +231,9 @@ def _validate(cfg: RunConfig) -> None:
     validate.nonnegative_float("reach_orientation_scale", cfg.reach_orientation_scale)
     validate.choice("conv_impl", cfg.conv_impl, CONV_IMPLS)
     validate.choice("seed_updates", cfg.seed_updates, train.SEED_UPDATES)
+    if cfg.seed_updates == "map" and ndev > 1:
+        raise validate.UsageError(f"--seed_updates=map runs seeds one after another on one device; "
+                                  f"with {ndev} devices use vmap (seeds are sharded across them)")
     validate.choice("conv_dtype", cfg.conv_dtype, ("float32", "bfloat16"))
     validate.int_range("image_size", cfg.image_size, 8, 512)
     if cfg.action_repeat is not None:

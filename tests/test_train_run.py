@@ -106,6 +106,7 @@ def test_resume_errors_leave_the_run_alone(runs):
     ("--num_envs=0", "--num_envs=0 must be an integer"),
     ("--max_episode_steps=21", "not a multiple of the 2 env steps"),
     ("--image_size=4", "--image_size=4 must be an integer in [8, 512]"),
+    ("--seed_updates=pmap", "--seed_updates='pmap'; allowed: vmap, map"),
 ])
 def test_bad_flags_one_line(flag, message, tmp_path):
     with pytest.raises(validate.UsageError) as e:
