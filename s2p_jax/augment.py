@@ -18,8 +18,7 @@ def random_shift(rng: jax.Array, obs: jnp.ndarray, pad: int = 4) -> jnp.ndarray:
     lead = obs.ndim - 3  # axes before H
     widths = [(0, 0)] * lead + [(pad, pad), (pad, pad), (0, 0)]
     padded = jnp.pad(obs, widths, mode="edge")
-    shifts = jax.random.randint(rng, (b, 2), 0, 2 * pad + 1)
-    return jax.vmap(lambda x, s: _crop(x, s, h, w))(padded, shifts)
+    return jax.vmap(lambda x, s: _crop(x, s, h, w))(padded, shifts_for(rng, b, pad))
 
 
 def _crop(x: jnp.ndarray, shift: jnp.ndarray, h: int, w: int) -> jnp.ndarray:
@@ -30,5 +29,6 @@ def _crop(x: jnp.ndarray, shift: jnp.ndarray, h: int, w: int) -> jnp.ndarray:
 
 
 def shifts_for(rng: jax.Array, batch: int, pad: int = 4) -> jnp.ndarray:
-    """The (dy, dx) offsets `random_shift` draws for this rng (for tests)."""
+    """The (dy, dx) offsets in [0, 2 pad] that `random_shift` draws for this rng
+    (also the crops of a padded replay buffer, `replay.gather`)."""
     return jax.random.randint(rng, (batch, 2), 0, 2 * pad + 1)

@@ -215,17 +215,17 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
                       ep_return=jnp.where(ended, 0.0, ret))
         return s, k_upd, stats, last
 
-    def update_seed(s: SeedState, key):
-        a, m = agent.update_many(s.agent, s.replay, key, s.frames, config.updates_per_iter)
-        return s.replace(agent=a), m
+    def update_seed(agent_state, replay, frames, key):
+        return agent.update_many(agent_state, replay, key, frames, config.updates_per_iter)
 
     def update_seeds(seeds, keys):
-        if config.seed_updates == "map":   # the replay goes in as xs only: no copy of it comes out
-            agents, m = jax.lax.map(
-                lambda a: agent.update_many(a[0], a[1], a[3], a[2], config.updates_per_iter),
-                (seeds.agent, seeds.replay, seeds.frames, keys))
-            return seeds.replace(agent=agents), m
-        return jax.vmap(update_seed)(seeds, keys)
+        """The UTD updates of every seed; the replay goes in only (no copy of it comes out)."""
+        xs = (seeds.agent, seeds.replay, seeds.frames, keys)
+        if config.seed_updates == "map":
+            agents, m = jax.lax.map(lambda x: update_seed(*x), xs)
+        else:
+            agents, m = jax.vmap(update_seed)(*xs)
+        return seeds.replace(agent=agents), m
 
     def reset_last(seeds, last):
         return jax.vmap(lambda s, l: s.replace(env=_where(l, v_auto_reset(s.env), s.env)))(seeds, last)

@@ -232,10 +232,16 @@ def update(state: AgentState, batch: replay_lib.Batch, rng, step):
     computed before the critic step (detached) and the updated critic.
     """
     c = state.spec.config
-    k_aug, k_aug2, k_tgt, k_act = jax.random.split(rng, 4)
+    k_aug, k_aug2, k_tgt, k_act = _update_keys(rng)
     batch = batch._replace(obs=augment_obs(k_aug, batch.obs, c.aug_pad),
                            next_obs=augment_obs(k_aug2, batch.next_obs, c.aug_pad))
     return learn(state, batch, k_tgt, k_act, step)
+
+
+def _update_keys(rng):
+    """(obs shift, next-obs shift, target noise, actor noise) keys of one update;
+    shared by both augmentation paths so they draw the same shifts."""
+    return jax.random.split(rng, 4)
 
 
 def learn(state: AgentState, batch: replay_lib.Batch, k_tgt, k_act, step):
@@ -299,7 +305,7 @@ def update_many(state: AgentState, replay: replay_lib.ReplayState, rng, step,
             batch = replay_lib.sample(replay, k_s, b, c.nstep, c.gamma, cdf)
             return update(s, batch, k_u, step)
         # the same keys and draws as `update`'s augment_obs, applied as crops at gather
-        k_aug, k_aug2, k_tgt, k_act = jax.random.split(k_u, 4)
+        k_aug, k_aug2, k_tgt, k_act = _update_keys(k_u)
         shifts = jnp.stack([augment.shifts_for(k, b * f, pad).reshape(b, f, 2)
                             for k in (k_aug, k_aug2)])
         batch = replay_lib.sample(replay, k_s, b, c.nstep, c.gamma, cdf, shifts)
