@@ -50,7 +50,7 @@ for s in $sections; do
     train) echo "== train"; timeout 200 python -m experiments.bench train --task=trapezoid --num_envs=64 \
       --num_seeds=1 2>&1 | grep -v warp ;;
     seeds)  # issue 5: five vmapped seeds against one, the full loop only
-      echo "== learner seed scaling"; timeout 150 python -m experiments.bench learner --agents s2p \
+      echo "== learner seed scaling"; timeout ${SEEDS_LEARNER_S:-150} python -m experiments.bench learner --agents s2p \
         --num_seeds 1,3,5 --no_flops 2>&1 | grep -v warp
       echo "== loop seed scaling"; for c in "1 vmap" "5 vmap" "5 map"; do set -- $c
         timeout $((${SEEDS_END:-590} - SECONDS)) python -m experiments.bench train --task=trapezoid --num_envs=64 \
