@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import json
 import os
 import statistics
 import time
@@ -26,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import profile_trace
-from s2p_jax import replay as R
+from s2p_jax import replay as R, train
 from s2p_jax.agents import common, drqv2, s2p_drqv2
 
 
@@ -84,17 +85,18 @@ def _replay(spec, num_envs=2, slots=64, seed=0):
 def bench_one(agent: str, conv_dtype: str, conv_impl: str, batch: int, res: int,
               updates: int, repeats: int, precision: str = "default",
               profile_dir: str | None = None, flops: bool = True,
-              augment_at_gather: bool | None = None, num_seeds: int = 1) -> dict:
+              augment_at_gather: bool | None = None, num_seeds: int = 1,
+              seed_updates: str = "vmap") -> dict:
     """Time one config; `precision` is jax_default_matmul_precision for f32
     convs and dots ('default' = the backend's choice, TF32 on recent GPUs)."""
     with (contextlib.nullcontext() if precision == "default"
           else jax.default_matmul_precision(precision)):
         return _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, precision,
-                          profile_dir, flops, augment_at_gather, num_seeds)
+                          profile_dir, flops, augment_at_gather, num_seeds, seed_updates)
 
 
 def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, precision, profile_dir,
-               flops, augment_at_gather, num_seeds):
+               flops, augment_at_gather, num_seeds, seed_updates):
     cfg = dataclasses.replace(common.DrQV2Config(), batch_size=batch, conv_dtype=conv_dtype,
                               conv_impl=conv_impl)
     if augment_at_gather is not None:
@@ -110,8 +112,13 @@ def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, preci
         stack = lambda x: jnp.broadcast_to(x, (num_seeds, *x.shape))
         state = jax.vmap(lambda k: common.init(k, spec))(jax.random.split(jax.random.key(0), num_seeds))
         rb = jax.tree.map(stack, rb)
-        vm = jax.vmap(common.update_many, in_axes=(0, 0, 0, None, None))
-        many = lambda st, r, k, s, n: vm(st, r, jax.random.split(k, num_seeds), s, n)
+        if seed_updates == "map":   # as train's --seed_updates=map: one seed after another
+            def many(st, r, k, s, n):
+                xs = (st, r, jax.random.split(k, num_seeds))
+                return jax.lax.map(lambda x: common.update_many(*x, s, n), xs)
+        else:
+            vm = jax.vmap(common.update_many, in_axes=(0, 0, 0, None, None))
+            many = lambda st, r, k, s, n: vm(st, r, jax.random.split(k, num_seeds), s, n)
     many = jax.jit(many, static_argnums=4, donate_argnums=0)
     t0 = time.perf_counter()
     compiled = many.lower(state, rb, jax.random.key(1), step, updates).compile()
@@ -132,6 +139,7 @@ def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, preci
             jax.block_until_ready((state, m))
     return dict(agent=agent, conv_dtype=conv_dtype, conv_impl=conv_impl, precision=precision,
                 augment_at_gather=cfg.augment_at_gather, num_seeds=num_seeds,
+                seed_updates=seed_updates if num_seeds > 1 else "-",
                 batch=batch, res=res, updates=updates, ms=ms, gflop=flops / 1e9,
                 tflops=num_seeds * flops / (ms * 1e-3) / 1e12,
                 compile_s=compile_s, finite=bool(np.isfinite(np.asarray(m["critic_loss"])).all()))
@@ -159,6 +167,10 @@ def main(argv=None):
     p.add_argument("--num_seeds", default="1",
                    help="comma list: seeds vmapped in one update (per-seed agent and replay, as the "
                         "train loop); ms is per vmapped update, TFLOP/s counts all seeds")
+    p.add_argument("--seed_updates", default="vmap",
+                   help="comma list of vmap | map: how several seeds' updates run (train's "
+                        "--seed_updates); ignored for 1 seed")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write the rows to FILE")
     p.add_argument("--no_flops", action="store_true",
                    help="skip the FLOP count (an XLA:CPU compile per config)")
     p.add_argument("--quick", action="store_true", help="2 updates x 1 repeat (CPU smoke run)")
@@ -171,32 +183,41 @@ def main(argv=None):
     print(f"# jax {jax.__version__} on {dev.platform}:{getattr(dev, 'device_kind', '?')}, "
           f"batch {a.batch}, {a.res}x{a.res}, {a.updates} updates/scan, median of {a.repeats}")
     gathers = {"default": None, "on": True, "off": False}
+    for m in a.seed_updates.split(","):
+        if m not in train.SEED_UPDATES:
+            p.error(f"--seed_updates {m!r}: use one of {', '.join(train.SEED_UPDATES)}")
     for g in a.augment_at_gather.split(","):
         if g not in gathers:
             p.error(f"--augment_at_gather {g!r}: use default, on or off")
-    hdr = f"{'agent':6} {'seeds':>5} {'conv':9} {'impl':8} {'gather':6} {'precision':13} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
+    hdr = f"{'agent':6} {'seeds':>5} {'mode':4} {'conv':9} {'impl':8} {'gather':6} {'precision':13} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
     print(hdr)
     print("-" * len(hdr))
     rows = []
     for agent in a.agents.split(","):
         for impl in impls:
             for dt in a.conv_dtype.split(","):
-                for prec, g, ns in [(x, y, int(z)) for x in a.precision.split(",")
-                                    for y in a.augment_at_gather.split(",")
-                                    for z in a.num_seeds.split(",")]:
+                combos = [(x, y, int(z), m) for x in a.precision.split(",")
+                          for y in a.augment_at_gather.split(",")
+                          for z in a.num_seeds.split(",")
+                          for m in (a.seed_updates.split(",") if int(z) > 1 else ["-"])]
+                for prec, g, ns, mode in combos:
                     pdir = (os.path.join(a.profile, f"{agent}_{impl}_{dt}_{prec}_{g}"
-                                         + (f"_x{ns}" if ns > 1 else "")) if a.profile else None)
+                                         + (f"_x{ns}{mode}" if ns > 1 else "")) if a.profile else None)
                     r = bench_one(agent, dt, impl, a.batch, a.res, a.updates, a.repeats, prec,
-                                  pdir, not a.no_flops, gathers[g], ns)
+                                  pdir, not a.no_flops, gathers[g], ns,
+                                  mode if ns > 1 else "vmap")
                     rows.append(r)
                     gather = "on" if r["augment_at_gather"] else "off"
-                    print(f"{r['agent']:6} {ns:5d} {r['conv_dtype']:9} {r['conv_impl']:8} {gather:6} {prec:13} "
+                    print(f"{r['agent']:6} {ns:5d} {mode:4} {r['conv_dtype']:9} {r['conv_impl']:8} {gather:6} {prec:13} "
                           f"{r['ms']:9.2f} {r['gflop']:10.2f} {r['tflops']:8.3f} {r['compile_s']:9.1f}"
                           + ("" if r["finite"] else "  (non-finite loss!)"), flush=True)
                     if pdir:
                         lines = profile_trace.summarise(pdir, top=40)
                         with open(pdir + ".txt", "w") as f:
                             f.write("\n".join(lines) + "\n")
+                    if a.json:
+                        with open(a.json, "w") as f:
+                            json.dump(rows, f, indent=1)
     return rows
 
 

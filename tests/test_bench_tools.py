@@ -8,6 +8,7 @@ import json
 
 import jax
 import numpy as np
+import pytest
 
 from experiments import bench_learner, profile_trace
 from s2p_jax import replay as R
@@ -88,6 +89,24 @@ def test_gpu_runs_names_deviations_and_kills_runs_that_ignore_sigterm():
     assert walls["q"] < 1.0 and polite.returncode == -15 and stubborn.returncode == -9
 
 
+def test_gpu_runs_keeps_the_record_of_every_call_of_a_resumed_run(tmp_path):
+    """run.json of a run cut and resumed twice lists the three calls and their total wall clock."""
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
+    import gpu_runs
+
+    path = str(tmp_path / "run.json")
+    for wall, resumed in [(300.0, False), (250.5, True), (40.0, True)]:
+        info = gpu_runs.with_earlier_segments(path, {"wall_seconds": wall, "resumed": resumed})
+        with open(path, "w") as fh:
+            json.dump(info, fh)
+    assert [x["wall_seconds"] for x in info["segments"]] == [300.0, 250.5, 40.0]
+    assert info["wall_seconds_total"] == 590.5 and info["wall_seconds"] == 40.0
+    fresh = gpu_runs.with_earlier_segments(path, {"wall_seconds": 1.0, "resumed": False})
+    assert len(fresh["segments"]) == 1        # a new run does not inherit an old record
+
+
 def test_bench_train_loop_only_reports_throughput_and_a_60k_projection(capsys):
     """The seed-scaling benchmark (issue 5) runs on CPU at smoke size and prints its projection."""
     from experiments import bench_train
@@ -98,9 +117,16 @@ def test_bench_train_loop_only_reports_throughput_and_a_60k_projection(capsys):
     assert "60K frames per seed, projected:" in printed and "| part" not in printed
 
 
-def test_learner_bench_vmaps_seeds_with_their_own_state(capsys):
-    """`--num_seeds 1,2`: one row per seed count; the 2-seed update runs per-seed states."""
+def test_learner_bench_vmaps_seeds_with_their_own_state(capsys, tmp_path):
+    """`--num_seeds 1,2 --seed_updates vmap,map`: one row per seed count and mode, written to --json."""
+    out = tmp_path / "rows.json"
     rows = bench_learner.main(["--agents", "drqv2", "--quick", "--batch", "4", "--res", "16",
-                               "--num_seeds", "1,2", "--no_flops"])
-    assert [r["num_seeds"] for r in rows] == [1, 2] and all(r["finite"] and r["ms"] > 0 for r in rows)
+                               "--num_seeds", "1,2", "--seed_updates", "vmap,map", "--no_flops",
+                               "--json", str(out)])
+    assert [(r["num_seeds"], r["seed_updates"]) for r in rows] == [(1, "-"), (2, "vmap"), (2, "map")]
+    assert all(r["finite"] and r["ms"] > 0 for r in rows)
     assert "seeds" in capsys.readouterr().out
+    assert json.loads(out.read_text()) == json.loads(json.dumps(rows))
+    with pytest.raises(SystemExit):
+        bench_learner.main(["--agents", "drqv2", "--quick", "--seed_updates", "pmap"])
+    assert "'pmap'" in capsys.readouterr().err

@@ -78,6 +78,19 @@ def wait_all(procs, timeout: float, grace: float, poll: float = 1.0) -> dict[str
     return walls
 
 
+def with_earlier_segments(path: str, info: dict) -> dict:
+    """A resumed run keeps the run.json of its earlier calls: `segments` lists every
+    call's record in order, `wall_seconds_total` sums them."""
+    earlier = []
+    if info.get("resumed") and os.path.exists(path):
+        with open(path) as fh:
+            old = json.load(fh)
+        earlier = old.get("segments", [{k: v for k, v in old.items() if k != "segments"}])
+    segments = [*earlier, dict(info)]
+    return {**info, "segments": segments,
+            "wall_seconds_total": round(sum(x["wall_seconds"] for x in segments), 1)}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(prog="gpu_runs", description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True)
@@ -119,9 +132,10 @@ def main(argv=None):
             info = {"command": "python -m experiments.run " + " ".join(args),
                     "commit": a.commit, "device": device, "date": date,
                     "wall_seconds": round(walls[name], 1), "returncode": proc.returncode,
-                    "concurrent_runs": len(procs), "resumed": a.resume,
+                    "concurrent_runs": len(procs), "resumed": "--resume" in proc.args,
                     # compile time is only "compile included" with a cold cache
                     "compile_cache_files_at_start": cached}
+            info = with_earlier_segments(os.path.join(logdir, "run.json"), info)
             with open(os.path.join(logdir, "run.json") if os.path.isdir(logdir) else os.devnull, "w") as fh:
                 json.dump(info, fh, indent=1)
             with open(os.path.join(a.root, name + ".log")) as fh:
