@@ -62,7 +62,7 @@ print(min(r, key=lambda x: x['ms'])['seed_updates'] if r else 'vmap')" "$out/see
       --num_seeds=1 2>&1 | grep -v warp ;;
     seeds)  # issue 5: five vmapped seeds against one, the full loop only
       echo "== learner seed scaling"; timeout ${SEEDS_LEARNER_S:-150} python -m experiments.bench learner --agents s2p \
-        --num_seeds 1,3,5 --no_flops 2>&1 | grep -v warp
+        --num_seeds ${SEEDS_LEARNER_N:-1,3,5} --seed_updates vmap,map --no_flops 2>&1 | grep -v warp
       echo "== loop seed scaling"; for c in "1 vmap" "5 vmap" "5 map"; do set -- $c
         timeout $((${SEEDS_END:-590} - SECONDS)) python -m experiments.bench train --task=trapezoid --num_envs=64 \
           --num_seeds=$1 --seed_updates=$2 --loop_only --chunk_iters 5 --repeats 2 ${SEEDS_ARGS:-} 2>&1 | grep -v warp; done ;;
