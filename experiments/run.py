@@ -50,8 +50,9 @@ class Method:
 METHODS = {
     "s2p_drqv2": Method("s2p_jax.agents.s2p_drqv2", "s2p", "s2p_force"),
     "drqv2": Method("s2p_jax.agents.drqv2", "drqv2", "drqv2_planned"),
+    "s2p_sac": Method("s2p_jax.agents.s2p_sac", "s2p", "s2p_force"),
 }
-PLANNED_METHODS = ("s2p_sac", "maple", "svea")   # SPEC.md s6; add a Method entry when their agent lands
+PLANNED_METHODS = ("maple", "svea")   # SPEC.md s6; add a Method entry when their agent lands
 
 
 # ------------------------------------------------------------------ config
@@ -565,7 +566,8 @@ def main(argv=None) -> str:
                         "fps": round(fps, 2), "chunk_seconds": round(dt, 3),
                         "wall_seconds": round(time.time() - t_start, 1)}
                 for k in ("train_reward", "updates", "critic_loss", "actor_loss", "critic_q",
-                          "critic_target_q", "batch_reward", "stddev"):
+                          "critic_target_q", "batch_reward", "stddev", "alpha_loss",
+                          *(f"{x}_{j}" for x in ("alpha", "entropy") for j in range(2))):
                     if k in m:
                         line[k] = _scalar(m[k][i])
                 lines.append(line)

@@ -127,6 +127,23 @@ class Actor(nn.Module):
         return jnp.tanh(MLP(self.hidden_dims, self.action_dim, name="policy")(f))
 
 
+class GaussianActor(nn.Module):
+    """SAC actor (DrQ / pytorch_sac): trunk -> MLP -> (mean, log_std) of a
+    Gaussian before the tanh squash; log_std is tanh-scaled into its bounds."""
+
+    action_dim: int
+    feature_dim: int = 64
+    hidden_dims: Sequence[int] = (1024, 1024)
+    log_std_bounds: tuple = (-10.0, 2.0)
+
+    @nn.compact
+    def __call__(self, h: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+        f = Trunk(self.feature_dim, name="trunk")(h)
+        mu, log_std = jnp.split(MLP(self.hidden_dims, 2 * self.action_dim, name="policy")(f), 2, -1)
+        lo, hi = self.log_std_bounds
+        return mu, lo + 0.5 * (hi - lo) * (jnp.tanh(log_std) + 1.0)
+
+
 class QHead(nn.Module):
     """One Q function on (trunk feature, action)."""
 

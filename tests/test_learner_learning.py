@@ -21,9 +21,9 @@ NUM_ENVS, CHUNK, UPDATES_PER_STEP, SEED_FRAMES = 8, 25, 8, 1000
 THRESHOLD, MAX_FRAMES = 0.75, 26_000
 
 
-def _learn(scheme: str, seed: int = 0):
+def _learn(scheme: str, seed: int = 0, agent=None):
     cfg = T.ToyConfig(scheme=scheme)
-    spec = T.toy_spec(cfg, AGENT)
+    spec = T.toy_spec(cfg, agent or AGENT)
     carry = T.init_carry(cfg, spec, NUM_ENVS, 2000, jax.random.key(seed))
     train = T.make_train_chunk(cfg, NUM_ENVS, CHUNK, UPDATES_PER_STEP, SEED_FRAMES)
     evaluate = T.make_eval(cfg, 64)

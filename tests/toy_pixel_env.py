@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from s2p_jax import replay as R
-from s2p_jax.agents import common
+from s2p_jax.agents import common, sac
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,15 +129,15 @@ def collect(cfg: ToyConfig, agent, env: ToyState, rng, frames, explore=True):
     k_loc, k_ins, k_reset = jax.random.split(rng, 3)
     o_loc = env.stack
     if cfg.scheme == "s2p":
-        a_loc = common.act(agent, o_loc, 0, k_loc, frames, explore)           # (N, 4)
+        a_loc = _algo(agent).act(agent, o_loc, 0, k_loc, frames, explore)           # (N, 4)
         e1 = jax.vmap(lambda s, a: _physics(cfg, s, a[:3]))(env, a_loc)
-        a_ins = common.act(agent, e1.stack, 1, k_ins, frames, explore)        # (N, 1)
+        a_ins = _algo(agent).act(agent, e1.stack, 1, k_ins, frames, explore)        # (N, 1)
         z = jnp.zeros_like(a_ins)
         e2 = jax.vmap(lambda s, a: _physics(cfg, s, a))(e1, jnp.concatenate([z, z, a_ins], -1))
         action = jnp.concatenate([a_loc, a_ins], -1)
         newest = jnp.stack([o_loc[:, -1], e1.stack[:, -1]], 1)               # (N, 2, R, R, 3)
     else:
-        action = common.act(agent, o_loc, 0, k_loc, frames, explore)
+        action = _algo(agent).act(agent, o_loc, 0, k_loc, frames, explore)
         e1 = jax.vmap(lambda s, a: _step_push(cfg, s, a[:3], False))(env, action)
         e2 = jax.vmap(lambda s, a: _step_push(cfg, s, a[:3], True))(e1, action)
         newest = o_loc[:, -1:]
@@ -170,8 +170,8 @@ def make_train_chunk(cfg: ToyConfig, num_envs: int, chunk: int, updates_per_step
         frames = c.frames + n
         agent, m = jax.lax.cond(
             frames >= seed_frames,
-            lambda a: common.update_many(a, rb, k_upd, frames, updates_per_step),
-            lambda a: (a, _zero_metrics()), c.agent)
+            lambda a: _algo(a).update_many(a, rb, k_upd, frames, updates_per_step),
+            lambda a: (a, _zero_metrics(a, rb, k_upd, frames)), c.agent)
         ep_ret = jnp.where(slot["last"], 0.0, c.ep_return + rew)
         c = c.replace(agent=agent, replay=rb, env=env, rng=rng, frames=frames, ep_return=ep_ret,
                       done_count=c.done_count + ended.sum(),
@@ -185,15 +185,19 @@ def make_train_chunk(cfg: ToyConfig, num_envs: int, chunk: int, updates_per_step
     return train_chunk
 
 
-def _zero_metrics():
-    z = jnp.float32(0.0)
-    return {k: z for k in ("critic_loss", "actor_loss", "critic_q", "critic_target_q",
-                           "batch_reward", "stddev")}
+def _algo(agent_state):
+    """The agent module of a state: the SAC family or DrQ-v2's `common`."""
+    return sac if isinstance(agent_state, sac.SACState) else common
+
+
+def _zero_metrics(agent_state, rb, key, frames):
+    shapes = jax.eval_shape(lambda a: _algo(a).update_many(a, rb, key, frames, 1)[1], agent_state)
+    return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
 
 def init_carry(cfg: ToyConfig, spec, num_envs: int, capacity_per_env: int, rng) -> Carry:
     k_a, k_e, k_r = jax.random.split(rng, 3)
-    agent = common.init(k_a, spec)
+    agent = (sac if isinstance(spec.config, sac.SACConfig) else common).init(k_a, spec)
     env = jax.vmap(lambda k: reset(cfg, k))(jax.random.split(k_e, num_envs))
     rb = R.init(spec.replay_config(num_envs, capacity_per_env))
     z = lambda: jnp.zeros((), jnp.int32)
@@ -222,8 +226,10 @@ def make_eval(cfg: ToyConfig, num_envs: int):
 
 
 def toy_spec(cfg: ToyConfig, agent_cfg: common.DrQV2Config):
-    from s2p_jax.agents import drqv2, s2p_drqv2
+    """S2P-DrQ-v2 / DrQ-v2 by scheme; a SACConfig gives S2P-SAC (s2p scheme)."""
+    from s2p_jax.agents import drqv2, s2p_drqv2, s2p_sac
     obs = (cfg.stack, cfg.res, cfg.res, 3)
     if cfg.scheme == "s2p":
-        return s2p_drqv2.make_spec(obs, 4, 1, agent_cfg)
+        make = s2p_sac.make_spec if isinstance(agent_cfg, sac.SACConfig) else s2p_drqv2.make_spec
+        return make(obs, 4, 1, agent_cfg)
     return drqv2.make_spec(obs, 4, agent_cfg)

@@ -1,4 +1,4 @@
-"""Building blocks shared by DrQ-v2 and S2P-DrQ-v2 (and later the SAC family).
+"""Building blocks shared by DrQ-v2, S2P-DrQ-v2 and the SAC family (`sac.py`).
 
 The agent is written for F observation streams, each with its own actor and
 its own critic (a trunk shared by `num_q` Q heads, as DrQ-v2), and ONE shared
@@ -224,18 +224,19 @@ def actor_loss(spec: AgentSpec, actor_params, critic_params, h, rng, std):
     return -jnp.mean(q.min(axis=1).sum(axis=0))
 
 
-def update(state: AgentState, batch: replay_lib.Batch, rng, step):
-    """One DrQ-v2 update: augment -> critic(+encoder) step -> actor step -> Polyak.
+def update(state: AgentState, batch: replay_lib.Batch, rng, step, learn_fn=None):
+    """One update: augment -> critic(+encoder) step -> actor step -> Polyak.
 
     Order and gradient flow follow drqv2.py: the target uses the online
     encoder (no grad) and the current actor; the actor step uses the features
     computed before the critic step (detached) and the updated critic.
+    `learn_fn` (default DrQ-v2's `learn`) is the agent's step after augmentation.
     """
     c = state.spec.config
     k_aug, k_aug2, k_tgt, k_act = _update_keys(rng)
     batch = batch._replace(obs=augment_obs(k_aug, batch.obs, c.aug_pad),
                            next_obs=augment_obs(k_aug2, batch.next_obs, c.aug_pad))
-    return learn(state, batch, k_tgt, k_act, step)
+    return (learn_fn or learn)(state, batch, k_tgt, k_act, step)
 
 
 def _update_keys(rng):
@@ -284,13 +285,15 @@ def learn(state: AgentState, batch: replay_lib.Batch, k_tgt, k_act, step):
 
 
 def update_many(state: AgentState, replay: replay_lib.ReplayState, rng, step,
-                num_updates: int):
+                num_updates: int, learn_fn=None):
     """lax.scan of (sample -> update) num_updates times; metrics averaged.
 
     A buffer stored padded (`augment_at_gather`) gets the random shift as a
     crop inside the replay gather: the same shifts and the same function as
     `update`'s augmentation of an unpadded batch (tested), one pass less.
+    `learn_fn` as in `update` (the SAC family passes its own).
     """
+    learn_fn = learn_fn or learn
     c = state.spec.config
     cdf = replay_lib.start_cdf(replay, c.nstep)      # the buffer is fixed during the scan
     pad = replay.cfg.pad
@@ -303,13 +306,13 @@ def update_many(state: AgentState, replay: replay_lib.ReplayState, rng, step,
         k_s, k_u = jax.random.split(key)
         if not pad:
             batch = replay_lib.sample(replay, k_s, b, c.nstep, c.gamma, cdf)
-            return update(s, batch, k_u, step)
+            return update(s, batch, k_u, step, learn_fn)
         # the same keys and draws as `update`'s augment_obs, applied as crops at gather
         k_aug, k_aug2, k_tgt, k_act = _update_keys(k_u)
         shifts = jnp.stack([augment.shifts_for(k, b * f, pad).reshape(b, f, 2)
                             for k in (k_aug, k_aug2)])
         batch = replay_lib.sample(replay, k_s, b, c.nstep, c.gamma, cdf, shifts)
-        return learn(s, batch, k_tgt, k_act, step)
+        return learn_fn(s, batch, k_tgt, k_act, step)
 
     state, metrics = jax.lax.scan(body, state, jax.random.split(rng, num_updates))
     return state, jax.tree.map(jnp.mean, metrics)
