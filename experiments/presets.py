@@ -35,6 +35,8 @@ PRESETS: dict[str, dict] = {
     "fig_force": dict(num_seeds=5, force_penalty=True),
     # Action-repeat ablation: S2P with AR 2 (4 env steps a decision) on force-penalised X / V.
     "ablation_ar": dict(num_seeds=5, force_penalty=True, action_repeat=2),
+    # Fig. rr_sac: S2P on SAC (S2P-SAC) on force-penalised X / V.
+    "ablation_sac": dict(num_seeds=5, force_penalty=True),
 }
 
 # (tasks, methods) each figure covers.
@@ -42,6 +44,7 @@ GRIDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "fig_benchmark": (TASKS, ("s2p_drqv2", "drqv2")),
     "fig_force": (("x_shape", "v_shape"), ("s2p_drqv2", "drqv2")),
     "ablation_ar": (("x_shape", "v_shape"), ("s2p_drqv2",)),
+    "ablation_sac": (("x_shape", "v_shape"), ("s2p_sac",)),
 }
 
 

@@ -208,7 +208,8 @@ def test_plot_pools_seeds_per_task_and_method(tmp_path):
     assert plot.method_label({"method": "drqv2"}) == "DrQ-v2" and not plot.deviates({"method": "drqv2"})
 
 
-@pytest.mark.parametrize("preset", ["default", "smoke", "shaped", "fig_benchmark", "fig_force", "ablation_ar"])
+@pytest.mark.parametrize("preset", ["default", "smoke", "shaped", "fig_benchmark", "fig_force", "ablation_ar",
+                                    "ablation_sac"])
 def test_presets_resolve_and_validate(preset, tmp_path):
     from experiments import presets, run
     cfg, _ = run.resolve([f"--preset={preset}", f"--logdir={tmp_path}/r"])
@@ -217,6 +218,7 @@ def test_presets_resolve_and_validate(preset, tmp_path):
         assert (cfg.frames, cfg.utd, cfg.batch_size, cfg.image_size, cfg.channels, cfg.hidden_dims) == \
             (60_000, 2, 256, 96, (32, 64, 128, 256), (1024, 1024))
     assert all(c.startswith("python -m experiments.run") for c in presets.commands(preset))
+    assert set(presets.GRIDS.get(preset, ((), ()))[1]) <= set(run.METHODS)     # every method runs
     assert cfg.reach_orientation_scale == (2.0 if preset == "shaped" else 0.0)
 
 
