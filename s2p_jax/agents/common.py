@@ -245,6 +245,23 @@ def _update_keys(rng):
     return jax.random.split(rng, 4)
 
 
+def critic_step(state, obs, actions, y):
+    """One Adam step of L_Q on {encoder, critic} (the encoder learns from the critic
+    only). Returns the new {encoder, critic}, their Adam state, L_Q, the features
+    h of obs (detached, for the actor step) and Q (K, B)."""
+    spec = state.spec
+
+    def c_loss(p):
+        h = encode(spec, p["encoder"], obs)
+        loss, q = critic_loss(spec, p["critic"], h, actions, y)
+        return loss, (h, q)
+
+    cp = {"encoder": state.params["encoder"], "critic": state.params["critic"]}
+    (l_q, (h, q)), g = jax.value_and_grad(c_loss, has_aux=True)(cp)
+    upd, critic_opt = optax.adam(spec.config.lr).update(g, state.critic_opt, cp)
+    return optax.apply_updates(cp, upd), critic_opt, l_q, jax.lax.stop_gradient(h), q
+
+
 def learn(state: AgentState, batch: replay_lib.Batch, k_tgt, k_act, step):
     """`update` after augmentation: batch obs are already shifted."""
     spec, c = state.spec, state.spec.config
@@ -258,17 +275,7 @@ def learn(state: AgentState, batch: replay_lib.Batch, k_tgt, k_act, step):
     y = td_target(spec, params, state.target_critic, h_next, batch.reward,
                   batch.discount, k_tgt, std)
 
-    def c_loss(p):
-        h = encode(spec, p["encoder"], obs)
-        loss, q = critic_loss(spec, p["critic"], h, actions, y)
-        return loss, (h, q)
-
-    cp = {"encoder": params["encoder"], "critic": params["critic"]}
-    (l_q, (h, q)), g = jax.value_and_grad(c_loss, has_aux=True)(cp)
-    upd, critic_opt = opt.update(g, state.critic_opt, cp)
-    cp = optax.apply_updates(cp, upd)
-
-    h = jax.lax.stop_gradient(h)
+    cp, critic_opt, l_q, h, q = critic_step(state, obs, actions, y)
     l_pi, ga = jax.value_and_grad(
         lambda ap: actor_loss(spec, ap, cp["critic"], h, k_act, std))(params["actor"])
     upd, actor_opt = opt.update(ga, state.actor_opt, params["actor"])

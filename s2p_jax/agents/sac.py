@@ -153,17 +153,7 @@ def learn(state: SACState, batch: replay_lib.Batch, k_tgt, k_act, step):
     h_next = jax.lax.stop_gradient(common.encode(spec, params["encoder"], batch.next_obs))
     y = td_target(spec, params, state.target_critic, h_next, batch.reward, batch.discount, k_tgt)
 
-    def c_loss(p):
-        h = common.encode(spec, p["encoder"], batch.obs)
-        loss, q = common.critic_loss(spec, p["critic"], h, actions, y)
-        return loss, (h, q)
-
-    cp = {"encoder": params["encoder"], "critic": params["critic"]}
-    (l_q, (h, q)), g = jax.value_and_grad(c_loss, has_aux=True)(cp)
-    upd, critic_opt = opt.update(g, state.critic_opt, cp)
-    cp = optax.apply_updates(cp, upd)
-
-    h = jax.lax.stop_gradient(h)
+    cp, critic_opt, l_q, h, q = common.critic_step(state, batch.obs, actions, y)
     (l_pi, logp), ga = jax.value_and_grad(
         lambda ap: actor_loss(spec, ap, cp["critic"], params["log_alpha"], h, k_act),
         has_aux=True)(params["actor"])
