@@ -565,11 +565,12 @@ def main(argv=None) -> str:
                            if k not in ("eval_success", "eval_return")},
                         "fps": round(fps, 2), "chunk_seconds": round(dt, 3),
                         "wall_seconds": round(time.time() - t_start, 1)}
+                updated = bool(m["updates"][i])      # learner metrics are None before the first update
                 for k in ("train_reward", "updates", "critic_loss", "actor_loss", "critic_q",
                           "critic_target_q", "batch_reward", "stddev", "alpha_loss",
                           *(f"{x}_{j}" for x in ("alpha", "entropy") for j in range(2))):
                     if k in m:
-                        line[k] = _scalar(m[k][i])
+                        line[k] = _scalar(m[k][i]) if updated or k in ("train_reward", "updates") else None
                 lines.append(line)
             write(lines)
             stopping = stop.signum is not None or (args.stop_after_chunks is not None

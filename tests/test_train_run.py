@@ -53,6 +53,9 @@ def test_outputs(runs):
     for key in ("frames", "seed", "train_return", "eval_success", "eval_return", "fps"):
         assert all(key in x for x in lines)
     assert lines[-1]["eval_success"] is not None and lines[-1]["updates"] > 0
+    # learner metrics exist only where the chunk updated (no 0.0 placeholders before warm-up)
+    assert all((x["critic_loss"] is None) == (x["updates"] == 0) for x in lines[1:])
+    assert isinstance(lines[-1]["critic_loss"], float)
     # eval diagnostics of the final states: the stage reached, distance and angle to the hole
     last = lines[-1]
     assert 0 <= last["eval_stage"] <= last["eval_max_stage"] <= 3
