@@ -28,7 +28,10 @@ import numpy as np
 
 from experiments import profile_trace
 from s2p_jax import replay as R, train
-from s2p_jax.agents import common, drqv2, s2p_drqv2
+from s2p_jax.agents import common, drqv2, s2p_drqv2, s2p_sac
+
+# --agents names -> agent modules (each with make_spec / init / update / update_many)
+AGENTS = {"s2p": s2p_drqv2, "drqv2": drqv2, "s2p_sac": s2p_sac}
 
 
 def _flops(compiled) -> float:
@@ -57,7 +60,7 @@ def count_flops(spec, state, rb) -> float:
     batch_a = jax.eval_shape(lambda r, k: R.sample(r, k, c.batch_size, c.nstep, c.gamma),
                              rb_a, key)
     batch_a = abstract(batch_a)
-    f_upd = _flops(jax.jit(common.update).lower(st, batch_a, key, step).compile())
+    f_upd = _flops(jax.jit(_module(spec).update).lower(st, batch_a, key, step).compile())
     f_smp = _flops(jax.jit(R.sample, static_argnums=(2, 3, 4)).lower(
         rb_a, key, c.batch_size, c.nstep, c.gamma).compile())
     return f_upd + f_smp
@@ -65,7 +68,14 @@ def count_flops(spec, state, rb) -> float:
 
 def _spec(agent: str, res: int, cfg: common.DrQV2Config):
     obs = (3, res, res, 3)
-    return s2p_drqv2.make_spec(obs, 4, 1, cfg) if agent == "s2p" else drqv2.make_spec(obs, 4, cfg)
+    if agent not in AGENTS:
+        raise ValueError(f"--agents {agent!r}: use one of {', '.join(AGENTS)}")
+    return AGENTS[agent].make_spec(obs, *((4,) if agent == "drqv2" else (4, 1)), config=cfg)
+
+
+def _module(spec):
+    """The agent module that owns a spec's update (the SAC family by its config)."""
+    return s2p_sac if isinstance(spec.config, s2p_sac.SACConfig) else common
 
 
 def _replay(spec, num_envs=2, slots=64, seed=0):
@@ -102,22 +112,23 @@ def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, preci
     if augment_at_gather is not None:
         cfg = dataclasses.replace(cfg, augment_at_gather=augment_at_gather)
     spec = _spec(agent, res, cfg)
-    state = common.init(jax.random.key(0), spec)
+    agent_mod = _module(spec)
+    state = agent_mod.init(jax.random.key(0), spec)
     rb = _replay(spec)
     step = jnp.int32(10_000)
     flops = count_flops(spec, state, rb) if flops else float("nan")
 
-    many = common.update_many
+    many = agent_mod.update_many
     if num_seeds > 1:   # as the train loop: per-seed agent and replay, vmapped (flops stay per seed)
         stack = lambda x: jnp.broadcast_to(x, (num_seeds, *x.shape))
-        state = jax.vmap(lambda k: common.init(k, spec))(jax.random.split(jax.random.key(0), num_seeds))
+        state = jax.vmap(lambda k: agent_mod.init(k, spec))(jax.random.split(jax.random.key(0), num_seeds))
         rb = jax.tree.map(stack, rb)
         if seed_updates == "map":   # as train's --seed_updates=map: one seed after another
             def many(st, r, k, s, n):
                 xs = (st, r, jax.random.split(k, num_seeds))
-                return jax.lax.map(lambda x: common.update_many(*x, s, n), xs)
+                return jax.lax.map(lambda x: agent_mod.update_many(*x, s, n), xs)
         else:
-            vm = jax.vmap(common.update_many, in_axes=(0, 0, 0, None, None))
+            vm = jax.vmap(agent_mod.update_many, in_axes=(0, 0, 0, None, None))
             many = lambda st, r, k, s, n: vm(st, r, jax.random.split(k, num_seeds), s, n)
     many = jax.jit(many, static_argnums=4, donate_argnums=0)
     t0 = time.perf_counter()
@@ -147,7 +158,7 @@ def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, preci
 
 def main(argv=None):
     p = argparse.ArgumentParser(prog="bench_learner", description=__doc__.splitlines()[0])
-    p.add_argument("--agents", default="s2p,drqv2")
+    p.add_argument("--agents", default="s2p,drqv2", help=f"comma list of {', '.join(AGENTS)}")
     p.add_argument("--conv_dtype", default="float32", help="comma list: float32,bfloat16")
     p.add_argument("--conv_impl", default="auto",
                    help="comma list: xla | im2col | auto (im2col on CPU, else xla)")
@@ -183,13 +194,16 @@ def main(argv=None):
     print(f"# jax {jax.__version__} on {dev.platform}:{getattr(dev, 'device_kind', '?')}, "
           f"batch {a.batch}, {a.res}x{a.res}, {a.updates} updates/scan, median of {a.repeats}")
     gathers = {"default": None, "on": True, "off": False}
+    for ag in a.agents.split(","):
+        if ag not in AGENTS:
+            p.error(f"--agents {ag!r}: use one of {', '.join(AGENTS)}")
     for m in a.seed_updates.split(","):
         if m not in train.SEED_UPDATES:
             p.error(f"--seed_updates {m!r}: use one of {', '.join(train.SEED_UPDATES)}")
     for g in a.augment_at_gather.split(","):
         if g not in gathers:
             p.error(f"--augment_at_gather {g!r}: use default, on or off")
-    hdr = f"{'agent':6} {'seeds':>5} {'mode':4} {'conv':9} {'impl':8} {'gather':6} {'precision':13} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
+    hdr = f"{'agent':7} {'seeds':>5} {'mode':4} {'conv':9} {'impl':8} {'gather':6} {'precision':13} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
     print(hdr)
     print("-" * len(hdr))
     rows = []
@@ -208,7 +222,7 @@ def main(argv=None):
                                   mode if ns > 1 else "vmap")
                     rows.append(r)
                     gather = "on" if r["augment_at_gather"] else "off"
-                    print(f"{r['agent']:6} {ns:5d} {mode:4} {r['conv_dtype']:9} {r['conv_impl']:8} {gather:6} {prec:13} "
+                    print(f"{r['agent']:7} {ns:5d} {mode:4} {r['conv_dtype']:9} {r['conv_impl']:8} {gather:6} {prec:13} "
                           f"{r['ms']:9.2f} {r['gflop']:10.2f} {r['tflops']:8.3f} {r['compile_s']:9.1f}"
                           + ("" if r["finite"] else "  (non-finite loss!)"), flush=True)
                     if pdir:

@@ -30,14 +30,15 @@ def test_flop_count_includes_the_encoder_convolutions():
     cfg = dataclasses.replace(common.DrQV2Config(), batch_size=8, channels=(8, 16),
                               hidden_dims=(32,), feature_dim=16)
     flops = {}
-    for agent in ("s2p", "drqv2"):
+    for agent in ("s2p", "drqv2", "s2p_sac"):
         spec = bench_learner._spec(agent, 24, cfg)
-        state = jax.eval_shape(lambda k: common.init(k, spec), jax.random.key(0))
+        state = jax.eval_shape(lambda k: bench_learner._module(spec).init(k, spec), jax.random.key(0))
         rb = jax.eval_shape(lambda: R.init(spec.replay_config(2, 16)))
         flops[agent] = bench_learner.count_flops(spec, state, rb)
     conv = 2 * _conv_macs(24, (8, 16)) * 8                      # FLOPs of one forward of the batch
     assert flops["drqv2"] > 3 * conv                            # obs fwd+bwd (~3x) + next fwd (1x)
     assert 1.7 < flops["s2p"] / flops["drqv2"] < 2.3
+    assert 1.0 < flops["s2p_sac"] / flops["s2p"] < 1.3          # same convs; wider actor heads, log-probs
 
 
 def test_trace_summary_groups_device_events_by_kernel_and_hlo_op(tmp_path):
@@ -130,3 +131,11 @@ def test_learner_bench_vmaps_seeds_with_their_own_state(capsys, tmp_path):
     with pytest.raises(SystemExit):
         bench_learner.main(["--agents", "drqv2", "--quick", "--seed_updates", "pmap"])
     assert "'pmap'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        bench_learner.main(["--agents", "maple", "--quick"])
+    assert "'maple'" in capsys.readouterr().err
+
+
+def test_learner_bench_times_s2p_sac():
+    rows = bench_learner.main(["--agents", "s2p_sac", "--quick", "--batch", "4", "--res", "16", "--no_flops"])
+    assert [r["agent"] for r in rows] == ["s2p_sac"] and rows[0]["finite"] and rows[0]["ms"] > 0
