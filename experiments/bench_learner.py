@@ -41,7 +41,7 @@ def _flops(compiled) -> float:
     return float((ca or {}).get("flops", float("nan")))
 
 
-def count_flops(spec, state, rb) -> float:
+def count_flops(spec, state, rb, agent_mod=common) -> float:
     """FLOPs of one `update` plus one `sample`, from XLA:CPU's cost analysis.
 
     Counted on CPU (abstract inputs, nothing runs) because XLA:GPU's cost
@@ -60,7 +60,7 @@ def count_flops(spec, state, rb) -> float:
     batch_a = jax.eval_shape(lambda r, k: R.sample(r, k, c.batch_size, c.nstep, c.gamma),
                              rb_a, key)
     batch_a = abstract(batch_a)
-    f_upd = _flops(jax.jit(_module(spec).update).lower(st, batch_a, key, step).compile())
+    f_upd = _flops(jax.jit(agent_mod.update).lower(st, batch_a, key, step).compile())
     f_smp = _flops(jax.jit(R.sample, static_argnums=(2, 3, 4)).lower(
         rb_a, key, c.batch_size, c.nstep, c.gamma).compile())
     return f_upd + f_smp
@@ -71,11 +71,6 @@ def _spec(agent: str, res: int, cfg: common.DrQV2Config):
     if agent not in AGENTS:
         raise ValueError(f"--agents {agent!r}: use one of {', '.join(AGENTS)}")
     return AGENTS[agent].make_spec(obs, *((4,) if agent == "drqv2" else (4, 1)), config=cfg)
-
-
-def _module(spec):
-    """The agent module that owns a spec's update (the SAC family by its config)."""
-    return s2p_sac if isinstance(spec.config, s2p_sac.SACConfig) else common
 
 
 def _replay(spec, num_envs=2, slots=64, seed=0):
@@ -112,11 +107,11 @@ def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, preci
     if augment_at_gather is not None:
         cfg = dataclasses.replace(cfg, augment_at_gather=augment_at_gather)
     spec = _spec(agent, res, cfg)
-    agent_mod = _module(spec)
+    agent_mod = AGENTS[agent]
     state = agent_mod.init(jax.random.key(0), spec)
     rb = _replay(spec)
     step = jnp.int32(10_000)
-    flops = count_flops(spec, state, rb) if flops else float("nan")
+    flops = count_flops(spec, state, rb, agent_mod) if flops else float("nan")
 
     many = agent_mod.update_many
     if num_seeds > 1:   # as the train loop: per-seed agent and replay, vmapped (flops stay per seed)
@@ -229,7 +224,7 @@ def main(argv=None):
                         lines = profile_trace.summarise(pdir, top=40)
                         with open(pdir + ".txt", "w") as f:
                             f.write("\n".join(lines) + "\n")
-                    if a.json:
+                    if a.json:      # after every row: a run cut by its timeout keeps what it measured
                         with open(a.json, "w") as f:
                             json.dump(rows, f, indent=1)
     return rows

@@ -32,9 +32,10 @@ def test_flop_count_includes_the_encoder_convolutions():
     flops = {}
     for agent in ("s2p", "drqv2", "s2p_sac"):
         spec = bench_learner._spec(agent, 24, cfg)
-        state = jax.eval_shape(lambda k: bench_learner._module(spec).init(k, spec), jax.random.key(0))
+        mod = bench_learner.AGENTS[agent]
+        state = jax.eval_shape(lambda k: mod.init(k, spec), jax.random.key(0))
         rb = jax.eval_shape(lambda: R.init(spec.replay_config(2, 16)))
-        flops[agent] = bench_learner.count_flops(spec, state, rb)
+        flops[agent] = bench_learner.count_flops(spec, state, rb, mod)
     conv = 2 * _conv_macs(24, (8, 16)) * 8                      # FLOPs of one forward of the batch
     assert flops["drqv2"] > 3 * conv                            # obs fwd+bwd (~3x) + next fwd (1x)
     assert 1.7 < flops["s2p"] / flops["drqv2"] < 2.3

@@ -185,9 +185,13 @@ def make_train_chunk(cfg: ToyConfig, num_envs: int, chunk: int, updates_per_step
     return train_chunk
 
 
+def _module(spec):
+    """The agent module of a spec: the SAC family (by its config) or DrQ-v2's `common`."""
+    return sac if isinstance(spec.config, sac.SACConfig) else common
+
+
 def _algo(agent_state):
-    """The agent module of a state: the SAC family or DrQ-v2's `common`."""
-    return sac if isinstance(agent_state, sac.SACState) else common
+    return _module(agent_state.spec)
 
 
 def _zero_metrics(agent_state, rb, key, frames):
@@ -197,7 +201,7 @@ def _zero_metrics(agent_state, rb, key, frames):
 
 def init_carry(cfg: ToyConfig, spec, num_envs: int, capacity_per_env: int, rng) -> Carry:
     k_a, k_e, k_r = jax.random.split(rng, 3)
-    agent = (sac if isinstance(spec.config, sac.SACConfig) else common).init(k_a, spec)
+    agent = _module(spec).init(k_a, spec)
     env = jax.vmap(lambda k: reset(cfg, k))(jax.random.split(k_e, num_envs))
     rb = R.init(spec.replay_config(num_envs, capacity_per_env))
     z = lambda: jnp.zeros((), jnp.int32)
