@@ -109,6 +109,27 @@ def test_gpu_runs_keeps_the_record_of_every_call_of_a_resumed_run(tmp_path):
     assert len(fresh["segments"]) == 1        # a new run does not inherit an old record
 
 
+def test_seed_mode_picks_the_fastest_float32_row_for_the_seed_count(tmp_path):
+    """tools/seed_mode.py hands gpu_session.sh the learner mode measured fastest (defaults when none)."""
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
+    import seed_mode
+
+    row = lambda n, mode, impl, ms, dt="float32": dict(num_seeds=n, seed_updates=mode, conv_impl=impl,
+                                                       conv_dtype=dt, ms=ms, finite=True)
+    a, b = tmp_path / "xla.json", tmp_path / "im2col.json"
+    a.write_text(json.dumps([row(1, "-", "xla", 4.0), row(3, "vmap", "xla", 11.0), row(3, "map", "xla", 12.0),
+                             row(5, "vmap", "xla", 19.0), row(5, "map", "xla", 20.0),
+                             row(5, "vmap", "xla", 1.0, dt="bfloat16")]))
+    b.write_text(json.dumps([row(1, "-", "im2col", 6.0), row(3, "vmap", "im2col", 13.0),
+                             row(5, "vmap", "im2col", 15.0)]))
+    assert seed_mode.main(["3", str(a), str(b)]) == "vmap xla"
+    assert seed_mode.main(["5", str(a), str(b)]) == "vmap im2col"     # the bf16 row does not count
+    assert seed_mode.main(["1", str(a), str(b)]) == "vmap xla"
+    assert seed_mode.main(["5", str(tmp_path / "missing.json")]) == "vmap xla"
+
+
 def test_bench_train_loop_only_reports_throughput_and_a_60k_projection(capsys):
     """The seed-scaling benchmark (issue 5) runs on CPU at smoke size and prints its projection."""
     from experiments import bench_train
