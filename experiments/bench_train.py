@@ -47,7 +47,7 @@ def main(argv=None):
     p.add_argument("--image_size", type=int, default=None)
     p.add_argument("--conv_impl", default=None, help="[default: the preset's]")
     p.add_argument("--augment_at_gather", default=None, choices=("on", "off"), help="[default: the preset's]")
-    p.add_argument("--seed_updates", default=None, choices=("vmap", "map"), help="[default: the preset's]")
+    p.add_argument("--seed_updates", default=None, choices=("vmap", "map", "auto"), help="[default: the preset's]")
     p.add_argument("--chunk_iters", type=int, default=10, help="vector steps per timed chunk")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--loop_only", action="store_true",
@@ -61,6 +61,7 @@ def main(argv=None):
               "conv_impl", "augment_at_gather", "seed_updates"):
         if getattr(args, k) is not None:
             values[k] = getattr(args, k)
+    values = run.resolve_seed_updates(values)
     fields = {f.name for f in dataclasses.fields(run.RunConfig)}
     cfg = run.RunConfig(preset=args.preset, **{k: v for k, v in values.items() if k in fields})
     scheme = run._scheme(cfg)

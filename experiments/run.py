@@ -127,7 +127,9 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "augment_at_gather": (bool, "store replay frames edge-padded so the random shift is a crop in the "
                           "replay gather (the same function and draws as shifting the batch; faster)"),
     "seed_updates": (str, "how the updates of --num_seeds seeds run: vmap (one batched program; the "
-                     "convs become grouped convs) or map (one seed after another, dense convs); same results"),
+                     "convs become grouped convs), map (one seed after another, dense convs; same results) "
+                     "or auto: map with xla convs on one device (vmap's grouped convs were 14-18x slower on "
+                     "an H100), else vmap"),
     "videos": (int, "eval points that write a wrist-camera GIF"),
 }
 
@@ -189,7 +191,7 @@ def resolve(argv) -> tuple[RunConfig, argparse.Namespace]:
     if preset is None:
         preset = "default" if jax.default_backend() in ("gpu", "cuda", "rocm", "tpu") else "smoke"
     validate.preset(preset, presets.PRESETS)
-    values = {**presets.resolve(preset), **explicit}
+    values = resolve_seed_updates({**presets.resolve(preset), **explicit})
     fields = {f.name for f in dataclasses.fields(RunConfig)}
     cfg = RunConfig(preset=preset, **{k: v for k, v in values.items() if k in fields})
     logdir = args.logdir or os.path.join("runs", f"{preset}_{cfg.task}_{cfg.method}_s{cfg.seed}")
@@ -199,6 +201,21 @@ def resolve(argv) -> tuple[RunConfig, argparse.Namespace]:
         raise validate.UsageError(f"--logdir={logdir} exists and is not empty; pass --resume to continue "
                                   f"it or choose another --logdir")
     return cfg, args
+
+
+def resolve_seed_updates(values: dict) -> dict:
+    """`seed_updates="auto"` -> map for lax (cuDNN) convs on one device, else vmap.
+
+    Measured on an H100 (docs/benchmarks.md): 5 seeds' S2P updates take 19.8 ms
+    under lax.map and 273 ms under vmap, whose per-seed kernels make every conv
+    a grouped conv; one seed under map is the plain program the learner bench
+    times. im2col convs are matmuls, which vmap batches well (the CPU default),
+    and several devices shard the vmapped seeds.
+    """
+    if values.get("seed_updates") != "auto":
+        return values
+    single = len(jax.devices()) == 1 and values.get("conv_impl", "xla") == "xla"
+    return {**values, "seed_updates": "map" if single else "vmap"}
 
 
 def _jsonable(v):

@@ -185,3 +185,15 @@ def test_resume_of_a_run_saved_before_augment_at_gather_keeps_unpadded_frames(tm
     (old / "config.json").write_text(json.dumps({"run": saved}))
     resumed, _ = run.resolve(["--resume", f"--logdir={old}", "--no_progress"])
     assert resumed.augment_at_gather is False and resumed.task == cfg.task
+
+
+def test_seed_updates_auto_picks_map_for_cudnn_convs_on_one_device(tmp_path):
+    """The presets' seed_updates="auto": lax.map for xla convs on one device (vmap's grouped
+    convs measured ~14x slower per seed on an H100), vmap for im2col; an explicit choice stays."""
+    assert run.resolve_seed_updates({"seed_updates": "auto", "conv_impl": "xla"})["seed_updates"] == "map"
+    assert run.resolve_seed_updates({"seed_updates": "auto", "conv_impl": "im2col"})["seed_updates"] == "vmap"
+    assert run.resolve_seed_updates({"seed_updates": "vmap", "conv_impl": "xla"})["seed_updates"] == "vmap"
+    cfg, _ = run.resolve(["--preset=default", "--num_seeds=3", f"--logdir={tmp_path}/a"])
+    assert cfg.seed_updates == "map"
+    cfg, _ = run.resolve(TINY + ["--num_seeds=3", f"--logdir={tmp_path}/b"])
+    assert cfg.seed_updates == "vmap"
