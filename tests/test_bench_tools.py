@@ -126,8 +126,8 @@ def test_seed_mode_picks_the_fastest_float32_row_for_the_seed_count(tmp_path):
                              row(5, "vmap", "im2col", 15.0)]))
     assert seed_mode.main(["3", str(a), str(b)]) == "vmap xla"
     assert seed_mode.main(["5", str(a), str(b)]) == "vmap im2col"     # the bf16 row does not count
-    assert seed_mode.main(["1", str(a), str(b)]) == "vmap xla"
-    assert seed_mode.main(["5", str(tmp_path / "missing.json")]) == "vmap xla"
+    assert seed_mode.main(["1", str(a), str(b)]) == "auto xla"
+    assert seed_mode.main(["5", str(tmp_path / "missing.json")]) == "auto xla"
 
 
 def test_bench_train_loop_only_reports_throughput_and_a_60k_projection(capsys):
@@ -154,10 +154,15 @@ def test_learner_bench_vmaps_seeds_with_their_own_state(capsys, tmp_path):
         bench_learner.main(["--agents", "drqv2", "--quick", "--seed_updates", "pmap"])
     assert "'pmap'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        bench_learner.main(["--agents", "maple", "--quick"])
-    assert "'maple'" in capsys.readouterr().err
+        bench_learner.main(["--agents", "ppo", "--quick"])
+    assert "'ppo'" in capsys.readouterr().err
 
 
 def test_learner_bench_times_s2p_sac():
     rows = bench_learner.main(["--agents", "s2p_sac", "--quick", "--batch", "4", "--res", "16", "--no_flops"])
     assert [r["agent"] for r in rows] == ["s2p_sac"] and rows[0]["finite"] and rows[0]["ms"] > 0
+
+
+def test_learner_bench_times_maple():
+    rows = bench_learner.main(["--agents", "maple", "--quick", "--batch", "4", "--res", "16", "--no_flops"])
+    assert [r["agent"] for r in rows] == ["maple"] and rows[0]["finite"] and rows[0]["ms"] > 0

@@ -4,7 +4,7 @@
 
 Rows of N seeds (float32 convs only: the paper's precision) from every FILE
 are compared by ms per update; with no such row (a cut benchmark, missing
-files) it prints the defaults, "vmap xla". Used by tools/gpu_session.sh to
+files) it prints the defaults, "auto xla". Used by tools/gpu_session.sh to
 hand the loop benchmark and the pair runs the mode the learner bench found
 fastest on that machine.
 """
@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import sys
 
-DEFAULT = ("vmap", "xla")
+DEFAULT = ("auto", "xla")     # experiments.run.resolve_seed_updates: map on one GPU
 
 
 def fastest(rows: list[dict], num_seeds: int) -> tuple[str, str]:
@@ -22,7 +22,7 @@ def fastest(rows: list[dict], num_seeds: int) -> tuple[str, str]:
     if not rows:
         return DEFAULT
     best = min(rows, key=lambda r: r["ms"])
-    return (best["seed_updates"] if num_seeds > 1 else "vmap"), best["conv_impl"]
+    return (best["seed_updates"] if num_seeds > 1 else "auto"), best["conv_impl"]
 
 
 def main(argv: list[str]) -> str:
