@@ -2,7 +2,7 @@
 # One device call: scripted-policy success on all tasks (compile-bound, run in
 # parallel), then the timing benchmarks one at a time. Usage on the device:
 #   bash tools/gpu_session.sh [sections...]   (default: oracle learner train)
-# sections: oracle learner variants learnerprof quick control seedpick pair train seeds sweep
+# sections: oracle learner variants learnerprof quick control seedpick seedprof pair train seeds sweep
 # (seedpick before pair or seeds: they run their seeds in the learner mode it found fastest;
 #  without it pair uses --seed_updates=auto, i.e. map on one GPU)
 set -u
@@ -47,6 +47,12 @@ for s in $sections; do
       fi
       read PAIR_SEED_UPDATES PAIR_CONV_IMPL < <(python tools/seed_mode.py 3 "$dev"/seed_modes_*.json)
       echo "3 seeds (the pair runs): --seed_updates=$PAIR_SEED_UPDATES --conv_impl=$PAIR_CONV_IMPL" ;;
+    seedprof)  # issue 5: where vmap's 3-seed update loses (profile), and im2col's vmapped rows
+      echo "== 3 seeds vmap profile"; timeout 120 python -m experiments.bench learner --agents s2p --num_seeds 3 \
+        --seed_updates vmap --conv_impl xla --no_flops --updates 10 --repeats 1 --profile /tmp/sprof 2>&1 | grep -v warp
+      cp /tmp/sprof/*.txt "$out"/ 2>/dev/null; head -40 /tmp/sprof/*.txt
+      echo "== im2col seeds"; timeout 150 python -m experiments.bench learner --agents s2p --num_seeds 1,5,3 \
+        --seed_updates vmap --conv_impl im2col --no_flops --json "$out/seed_modes_im2col.json" 2>&1 | grep -v warp ;;
     pair)  # issue 6: S2P + DrQ-v2, 3 seeds each, on ${PAIR_TASK:-x_shape}; call again on the warm machine to continue
       echo "== pair ${PAIR_TASK:-x_shape}"; python tools/gpu_runs.py --out "$out" --tag "pair_${PAIR_TASK:-x_shape}" \
         --commit "${COMMIT:-unknown}" --root "$PWD/runs/device" --resume --timeout $((520 - SECONDS)) -- \
