@@ -53,6 +53,17 @@ class DrQV2Config:
     conv_impl: str = "xla"                              # "im2col": fast in lax.scan on CPU
     augment_at_gather: bool = True                      # store frames padded; shift = crop at gather (faster, same function)
 
+    @classmethod
+    def of(cls, config: "DrQV2Config | None"):
+        """A `cls` config with the fields it shares with `config` (e.g. the CLI's plain
+        DrQV2Config made into an agent's subclass config, which keeps its defaults)."""
+        if isinstance(config, cls):
+            return config
+        if config is None:
+            return cls()
+        names = {f.name for f in dataclasses.fields(cls)} & {f.name for f in dataclasses.fields(config)}
+        return cls(**{n: getattr(config, n) for n in names})
+
 
 @dataclasses.dataclass(frozen=True)
 class AgentSpec:
@@ -210,7 +221,12 @@ def td_target(spec: AgentSpec, params, target_critic, h_next, reward, discount, 
 def critic_loss(spec: AgentSpec, critic_params, h, actions, y):
     """sum_k mean_B (sum_s Q_{s,k}(h_s, a_s) - y)^2."""
     q = critic_q(spec, critic_params, h, actions).sum(axis=0)         # (K, B)
-    return jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1)), q
+    return _td_loss(q, y), q
+
+
+def _td_loss(q, y):
+    """sum_k mean_B (q_k - y)^2 of q (K, ..., B): one loss per middle index."""
+    return jnp.sum(jnp.mean((q - y) ** 2, axis=-1), axis=0)
 
 
 def actor_loss(spec: AgentSpec, actor_params, critic_params, h, rng, std):
@@ -249,21 +265,46 @@ def critic_step(state, obs, actions, y):
     """One Adam step of L_Q on {encoder, critic} (the encoder learns from the critic
     only). Returns the new {encoder, critic}, their Adam state, L_Q, the features
     h of obs (detached, for the actor step) and Q (K, B)."""
+    return critic_step_views(state, ((obs, 1.0),), actions, y)[:5]
+
+
+def critic_step_views(state, views, actions, y):
+    """`critic_step` on several views of the same transitions (SVEA's weak and strong
+    augmentations): L = sum_i w_i L_Q(obs_i) for views ((obs_i, w_i), ...) with one
+    target y. The views go through the encoder and critic as one concatenated
+    batch (SVEA's code); a view of (static) weight 0 is not computed, so
+    ((obs, 1.0), (strong, 0.0)) is exactly `critic_step(obs)`. Returns critic_step's
+    outputs (h and Q of the first view) and the unweighted L_Q of each view."""
     spec = state.spec
+    views = tuple((o, w) for o, w in views if w != 0)
+    n = len(views)
 
     def c_loss(p):
+        obs = views[0][0] if n == 1 else jnp.concatenate([o for o, _ in views])
         h = encode(spec, p["encoder"], obs)
-        loss, q = critic_loss(spec, p["critic"], h, actions, y)
-        return loss, (h, q)
+        if n == 1:
+            loss, q = critic_loss(spec, p["critic"], h, actions, y)
+            return views[0][1] * loss, (h, q, loss[None])
+        acts = tuple(jnp.concatenate([a] * n) for a in actions)
+        q = critic_q(spec, p["critic"], h, acts).sum(axis=0)          # (K, n B)
+        q = q.reshape(q.shape[0], n, -1)                              # (K, n, B)
+        losses = _td_loss(q, y)                                       # (n,)
+        b = y.shape[0]
+        return sum(w * losses[i] for i, (_, w) in enumerate(views)), (h[:b], q[:, 0], losses)
 
     cp = {"encoder": state.params["encoder"], "critic": state.params["critic"]}
-    (l_q, (h, q)), g = jax.value_and_grad(c_loss, has_aux=True)(cp)
+    (l_q, (h, q, losses)), g = jax.value_and_grad(c_loss, has_aux=True)(cp)
     upd, critic_opt = optax.adam(spec.config.lr).update(g, state.critic_opt, cp)
-    return optax.apply_updates(cp, upd), critic_opt, l_q, jax.lax.stop_gradient(h), q
+    return optax.apply_updates(cp, upd), critic_opt, l_q, jax.lax.stop_gradient(h), q, losses
 
 
-def learn(state: AgentState, batch: replay_lib.Batch, k_tgt, k_act, step):
-    """`update` after augmentation: batch obs are already shifted."""
+def learn(state: AgentState, batch: replay_lib.Batch, k_tgt, k_act, step, views=None):
+    """`update` after augmentation: batch obs are already shifted.
+
+    `views` (default: the batch obs, weight 1) are the critic's (name, obs, weight)
+    views of batch.obs (`critic_step_views`; SVEA's weak and strong streams);
+    the actor learns on the first. With several, metrics add critic_loss_<name>.
+    """
     spec, c = state.spec, state.spec.config
     opt = optax.adam(c.lr)
     obs, next_obs = batch.obs, batch.next_obs
@@ -275,7 +316,8 @@ def learn(state: AgentState, batch: replay_lib.Batch, k_tgt, k_act, step):
     y = td_target(spec, params, state.target_critic, h_next, batch.reward,
                   batch.discount, k_tgt, std)
 
-    cp, critic_opt, l_q, h, q = critic_step(state, obs, actions, y)
+    views = views or (("obs", obs, 1.0),)
+    cp, critic_opt, l_q, h, q, losses = critic_step_views(state, [(o, w) for _, o, w in views], actions, y)
     l_pi, ga = jax.value_and_grad(
         lambda ap: actor_loss(spec, ap, cp["critic"], h, k_act, std))(params["actor"])
     upd, actor_opt = opt.update(ga, state.actor_opt, params["actor"])
@@ -288,6 +330,9 @@ def learn(state: AgentState, batch: replay_lib.Batch, k_tgt, k_act, step):
     metrics = {"critic_loss": l_q, "actor_loss": l_pi, "critic_q": q.mean(),
                "critic_target_q": y.mean(), "batch_reward": batch.reward.mean(),
                "stddev": std}
+    if len(views) > 1:
+        names = [name for name, _, w in views if w != 0]
+        metrics.update({f"critic_loss_{name}": losses[i] for i, name in enumerate(names)})
     return new, metrics
 
 
