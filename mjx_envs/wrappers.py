@@ -5,7 +5,9 @@ A *scheme* is the sequence of primitives one agent decision executes
 policy of that stream sees the frame stack, outputs an action for some of the
 command's components (a_x, a_y, a_z, a_r), and the env executes it for
 `repeat` env steps (action repeat), optionally as a planned sequence of
-sub-steps with masks (the DrQ-v2 locate-then-insert plan). After each
+sub-steps with masks (the DrQ-v2 locate-then-insert plan), or as one of
+several *options* the policy chooses between (MAPLE: a one-hot choice of
+location or insertion plus the parameters of the chosen one). After each
 primitive the newest frame is pushed on the stack, so S2P's two streams are
 windows of one timeline: o_loc(t) ends at the frame after the last insertion,
 o_ins(t) at the frame after the location step.
@@ -40,6 +42,24 @@ class Primitive:
     dims: tuple[int, ...]                       # command components the policy's action fills
     plan: tuple[tuple[int, ...], ...] | None = None  # sub-steps, each the components it executes
     repeat: int = 1
+    # MAPLE: the policy picks one of these component sets per decision. Its action is
+    # (K one-hot, P params), P = the widest option; an option commands its components
+    # from the first params and the env takes the option at argmax of the one-hot.
+    options: tuple[tuple[int, ...], ...] | None = None
+
+    def __post_init__(self):
+        if self.options is not None:
+            if self.plan is not None:
+                raise ValueError("a primitive with options has no plan")
+            if not all(set(o) <= set(self.dims) for o in self.options):
+                raise ValueError(f"options {self.options} command components outside dims {self.dims}")
+
+    @property
+    def action_dim(self) -> int:
+        """Width of the policy's action: len(dims), or K + P with options."""
+        if self.options is None:
+            return len(self.dims)
+        return len(self.options) + max(len(o) for o in self.options)
 
     @property
     def sub_steps(self) -> tuple[tuple[int, ...], ...]:
@@ -58,14 +78,15 @@ class Scheme:
 
     @property
     def action_dims(self) -> tuple[int, ...]:
-        return tuple(len(p.dims) for p in self.streams)
+        return tuple(p.action_dim for p in self.streams)
 
     @property
     def env_steps_per_decision(self) -> int:
         return sum(p.env_steps for p in self.streams)
 
 
-SCHEME_NAMES = ("s2p", "s2p_force", "s2p_sim2real", "drqv2", "drqv2_planned", "single")
+SCHEME_NAMES = ("s2p", "s2p_force", "s2p_sim2real", "drqv2", "drqv2_planned", "maple", "maple_force",
+                "single")
 
 
 def make_scheme(name: str, action_repeat: int | None = None, frame_stack: int = 3) -> Scheme:
@@ -85,6 +106,10 @@ def make_scheme(name: str, action_repeat: int | None = None, frame_stack: int = 
         streams = (Primitive(ALL, repeat=rep(2)),)
     elif name == "drqv2_planned":  # one policy, planned (x, y, 0, r) -> (0, 0, z, 0), AR 1
         streams = (Primitive(ALL, plan=(XY_R, Z), repeat=rep(1)),)
+    elif name == "maple":        # one policy picks location (x, y, z, r) or insertion (0, 0, z, 0); AR 2
+        streams = (Primitive(ALL, options=(ALL, Z), repeat=rep(2)),)
+    elif name == "maple_force":  # force-penalised: location (x, y, 0, r) or insertion; AR 1
+        streams = (Primitive(ALL, options=(XY_R, Z), repeat=rep(1)),)
     elif name == "single":       # one policy, one env step per decision (scripted policies, debugging)
         streams = (Primitive(ALL, repeat=rep(1)),)
     else:
@@ -129,9 +154,18 @@ class SchemeEnv:
                            first=jnp.ones((), bool), rng=rng, frames=jnp.zeros((), jnp.int32))
 
     def command(self, stream: int, action: jax.Array, sub_step: tuple[int, ...]) -> jax.Array:
-        """The 4-vector command of one sub-step of a primitive from the policy's action."""
+        """The 4-vector command of one sub-step of a primitive from the policy's action.
+
+        With options (MAPLE) the action is (one-hot, params): every option's
+        command is built from the first params and the argmax one is taken.
+        """
         prim = self.scheme.streams[stream]
-        cmd = jnp.zeros(4).at[jnp.asarray(prim.dims)].set(action)
+        if prim.options is None:
+            cmd = jnp.zeros(4).at[jnp.asarray(prim.dims)].set(action)
+        else:
+            k = len(prim.options)
+            cmd = jnp.stack([jnp.zeros(4).at[jnp.asarray(o)].set(action[k:k + len(o)])
+                             for o in prim.options])[jnp.argmax(action[:k])]
         mask = jnp.zeros(4).at[jnp.asarray(sub_step)].set(1.0)
         return cmd * mask
 
@@ -154,7 +188,7 @@ class SchemeEnv:
         if not self.uniform:
             raise ValueError(f"scheme {self.scheme.name!r}: primitives run different numbers of env "
                              f"steps ({[p.env_steps for p in self.scheme.streams]}); use step_stream")
-        cmds = jnp.stack([self._commands(s, action[:len(p.dims)])
+        cmds = jnp.stack([self._commands(s, action[:p.action_dim])
                           for s, p in enumerate(self.scheme.streams)])
         return self._execute(state, cmds[stream])
 

@@ -17,8 +17,14 @@ def test_scheme_shapes():
     assert wrappers.make_scheme("drqv2").env_steps_per_decision == 2
     assert wrappers.make_scheme("drqv2_planned").env_steps_per_decision == 2
     assert wrappers.make_scheme("s2p", action_repeat=2).env_steps_per_decision == 4
-    with pytest.raises(ValueError, match="unknown scheme 'maple'; allowed: s2p"):
-        wrappers.make_scheme("maple")
+    assert wrappers.make_scheme("maple").action_dims == (2 + 4,)        # (one-hot loc / ins, params)
+    assert wrappers.make_scheme("maple").env_steps_per_decision == 2    # AR 2
+    assert wrappers.make_scheme("maple_force").action_dims == (2 + 3,)
+    assert wrappers.make_scheme("maple_force").env_steps_per_decision == 1
+    with pytest.raises(ValueError, match="unknown scheme 'ppo'; allowed: s2p"):
+        wrappers.make_scheme("ppo")
+    with pytest.raises(ValueError, match="outside dims"):
+        wrappers.Primitive(wrappers.XY_R, options=(wrappers.ALL, wrappers.Z))
 
 
 def test_commands_mask_the_primitive_components():
@@ -30,6 +36,41 @@ def test_commands_mask_the_primitive_components():
     a = jnp.array([0.1, 0.2, 0.3, 0.4])
     np.testing.assert_allclose(planned.command(0, a, (0, 1, 3)), [0.1, 0.2, 0, 0.4])
     np.testing.assert_allclose(planned.command(0, a, (2,)), [0, 0, 0.3, 0])
+
+
+def test_maple_commands_execute_the_chosen_option():
+    """(one-hot, params): location commands (x, y, z, r) (force: (x, y, 0, r)) from the
+    params, insertion (0, 0, z, 0) from the first param; the argmax of the one-hot picks."""
+    env = make_env()
+    maple = wrappers.SchemeEnv(env, wrappers.make_scheme("maple"))
+    sub = maple.scheme.streams[0].sub_steps[0]
+    p = [0.1, -0.2, 0.3, -0.4]
+    np.testing.assert_allclose(maple.command(0, jnp.array([1.0, 0.0, *p]), sub), p)
+    np.testing.assert_allclose(maple.command(0, jnp.array([0.0, 1.0, *p]), sub), [0, 0, 0.1, 0])
+    force = wrappers.SchemeEnv(env, wrappers.make_scheme("maple_force"))
+    sub = force.scheme.streams[0].sub_steps[0]
+    np.testing.assert_allclose(force.command(0, jnp.array([1.0, 0.0, 0.1, -0.2, 0.3]), sub), [0.1, -0.2, 0, 0.3])
+    np.testing.assert_allclose(force.command(0, jnp.array([0.0, 1.0, 0.1, -0.2, 0.3]), sub), [0, 0, 0.1, 0])
+
+
+def test_maple_steps_execute_the_chosen_command():
+    """A MAPLE decision runs the chosen option's command for AR 2 steps: its (2, 4)
+    commands are DrQ-v2's AR-2 commands of (x, y, z, r) or (0, 0, z, 0), and the physics
+    (step_any, one compile) of insertion(z, junk) equals location (0, 0, z, 0)."""
+    env = make_env()
+    maple = wrappers.SchemeEnv(env, wrappers.make_scheme("maple"))
+    drq = wrappers.SchemeEnv(env, wrappers.make_scheme("drqv2"))
+    p = [0.6, -0.5, -0.7, 0.4]
+    for one_hot, cmd in (([1.0, 0.0], p), ([0.0, 1.0], [0.0, 0.0, p[0], 0.0])):
+        np.testing.assert_allclose(maple._commands(0, jnp.array(one_hot + p)), drq._commands(0, jnp.array(cmd)))
+    s0 = maple.reset(jax.random.PRNGKey(3))
+    step = jax.jit(lambda s, a: maple.step_any(s, jnp.int32(0), a))
+    ins = step(s0, jnp.array([0.0, 1.0, -0.7, 0.9, -0.9, 0.9]))
+    loc = step(s0, jnp.array([1.0, 0.0, 0.0, 0.0, -0.7, 0.0]))
+    moved = step(s0, jnp.array([1.0, 0.0, 0.9, -0.9, -0.7, 0.9]))
+    assert int(ins.frames) == 2
+    np.testing.assert_allclose(np.asarray(ins.env.data.qpos), np.asarray(loc.env.data.qpos), atol=1e-6)
+    assert np.abs(np.asarray(moved.env.data.qpos) - np.asarray(ins.env.data.qpos)).max() > 1e-3
 
 
 def test_s2p_streams_share_one_frame_timeline_and_reset_fills_stack():
