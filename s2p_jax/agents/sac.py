@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -41,14 +41,6 @@ class SACConfig(DrQV2Config):
     init_temperature: float = 0.1              # paper table: temperature coefficients 0.1
     target_entropy: tuple = ()                 # per stream; () = -dim(a_s) (SAC's heuristic)
     log_std_bounds: tuple = (-10.0, 2.0)       # DrQ (SAC) / pytorch_sac
-
-    @classmethod
-    def of(cls, config: DrQV2Config | None) -> "SACConfig":
-        """A SACConfig with `config`'s shared fields (a plain DrQV2Config from the CLI)."""
-        if isinstance(config, cls):
-            return config
-        return cls(**{f.name: getattr(config, f.name) for f in dataclasses.fields(DrQV2Config)}) \
-            if config is not None else cls()
 
 
 @struct.dataclass
@@ -74,18 +66,27 @@ def target_entropy(spec: AgentSpec) -> jnp.ndarray:
     return jnp.asarray(t, jnp.float32)
 
 
-def init(rng: jax.Array, spec: AgentSpec) -> SACState:
+def new_state(rng: jax.Array, spec: AgentSpec, init_actor, num_alpha: int) -> SACState:
+    """DrQ-v2's encoder, critic, target and Adam (`common.init`), the actor params of
+    init_actor(rng, h) for features h (1, repr), and `num_alpha` temperatures at
+    `init_temperature`, each with its Adam state."""
     k_base, k_act = jax.random.split(rng)
-    base = common.init(k_base, spec)       # encoder, critic, its target and Adam: DrQ-v2's
+    base = common.init(k_base, spec)
     dummy = jnp.zeros((1, *spec.obs_shape), jnp.uint8)
     h = jnp.zeros_like(common.encode(spec, base.params["encoder"], dummy))
-    actor_params = tuple(a.init(k, h)["params"]
-                         for a, k in zip(actors(spec), jax.random.split(k_act, spec.num_streams)))
-    log_alpha = jnp.full((spec.num_streams,), math.log(spec.config.init_temperature), jnp.float32)
+    actor_params = init_actor(k_act, h)
+    log_alpha = jnp.full((num_alpha,), math.log(spec.config.init_temperature), jnp.float32)
     opt = optax.adam(spec.config.lr)
     return SACState(params={**base.params, "actor": actor_params, "log_alpha": log_alpha},
                     target_critic=base.target_critic, critic_opt=base.critic_opt,
                     actor_opt=opt.init(actor_params), alpha_opt=opt.init(log_alpha), spec=spec)
+
+
+def init(rng: jax.Array, spec: AgentSpec) -> SACState:
+    def init_actors(key, h):
+        return tuple(a.init(k, h)["params"]
+                     for a, k in zip(actors(spec), jax.random.split(key, spec.num_streams)))
+    return new_state(rng, spec, init_actors, spec.num_streams)
 
 
 def squashed_sample(mu, log_std, eps):
@@ -144,23 +145,44 @@ def alpha_loss(log_alpha, logp, target_ent):
     return jnp.sum(jnp.mean(-jnp.exp(log_alpha)[:, None] * gap, axis=1))
 
 
-def learn(state: SACState, batch: replay_lib.Batch, k_tgt, k_act, step):
-    """`common.update`'s step after augmentation, with SAC's target, actor and temperature."""
+@dataclasses.dataclass(frozen=True)
+class Losses:
+    """What a member of the SAC family defines; `learn_step` does the rest.
+
+    td_target(spec, params, target_critic, h_next, reward, discount, rng) -> y
+    actor_loss(spec, actor_params, critic_params, log_alpha, h, rng) -> (loss, aux)
+    alpha_loss(log_alpha, aux, target_entropy) -> loss
+    target_entropy(spec) -> array like log_alpha
+    metrics(spec, log_alpha, aux, batch) -> {name: scalar}
+    (h, h_next: (B, F, repr) features, detached)
+    """
+
+    td_target: Callable
+    actor_loss: Callable
+    alpha_loss: Callable
+    target_entropy: Callable
+    metrics: Callable
+
+
+def learn_step(losses: Losses, state: SACState, batch: replay_lib.Batch, k_tgt, k_act, step):
+    """`common.update`'s step after augmentation for a SAC-family agent: target, critic
+    (+encoder) step, then the actor and temperature steps on the detached features and
+    the updated critic, then Polyak."""
     spec, c = state.spec, state.spec.config
     opt = optax.adam(c.lr)
     actions = common.split_action(spec, batch.action)
     params = state.params
     h_next = jax.lax.stop_gradient(common.encode(spec, params["encoder"], batch.next_obs))
-    y = td_target(spec, params, state.target_critic, h_next, batch.reward, batch.discount, k_tgt)
+    y = losses.td_target(spec, params, state.target_critic, h_next, batch.reward, batch.discount, k_tgt)
 
     cp, critic_opt, l_q, h, q = common.critic_step(state, batch.obs, actions, y)
-    (l_pi, logp), ga = jax.value_and_grad(
-        lambda ap: actor_loss(spec, ap, cp["critic"], params["log_alpha"], h, k_act),
+    (l_pi, aux), ga = jax.value_and_grad(
+        lambda ap: losses.actor_loss(spec, ap, cp["critic"], params["log_alpha"], h, k_act),
         has_aux=True)(params["actor"])
     upd, actor_opt = opt.update(ga, state.actor_opt, params["actor"])
     actor_params = optax.apply_updates(params["actor"], upd)
 
-    l_a, g_alpha = jax.value_and_grad(alpha_loss)(params["log_alpha"], logp, target_entropy(spec))
+    l_a, g_alpha = jax.value_and_grad(losses.alpha_loss)(params["log_alpha"], aux, losses.target_entropy(spec))
     upd, alpha_opt = opt.update(g_alpha, state.alpha_opt, params["log_alpha"])
     log_alpha = optax.apply_updates(params["log_alpha"], upd)
 
@@ -171,9 +193,22 @@ def learn(state: SACState, batch: replay_lib.Batch, k_tgt, k_act, step):
         critic_opt=critic_opt, actor_opt=actor_opt, alpha_opt=alpha_opt)
     metrics = {"critic_loss": l_q, "actor_loss": l_pi, "alpha_loss": l_a, "critic_q": q.mean(),
                "critic_target_q": y.mean(), "batch_reward": batch.reward.mean(),
-               **{f"alpha_{s}": jnp.exp(log_alpha[s]) for s in range(spec.num_streams)},
-               **{f"entropy_{s}": -logp[s].mean() for s in range(spec.num_streams)}}
+               **losses.metrics(spec, log_alpha, aux, batch)}
     return new, metrics
+
+
+def _metrics(spec: AgentSpec, log_alpha, logp, batch):
+    return {**{f"alpha_{s}": jnp.exp(log_alpha[s]) for s in range(spec.num_streams)},
+            **{f"entropy_{s}": -logp[s].mean() for s in range(spec.num_streams)}}
+
+
+LOSSES = Losses(td_target=td_target, actor_loss=actor_loss, alpha_loss=alpha_loss,
+                target_entropy=target_entropy, metrics=_metrics)
+
+
+def learn(state: SACState, batch: replay_lib.Batch, k_tgt, k_act, step):
+    """S2P-SAC's step after augmentation (`learn_step` with this module's losses)."""
+    return learn_step(LOSSES, state, batch, k_tgt, k_act, step)
 
 
 def update(state: SACState, batch: replay_lib.Batch, rng, step):
