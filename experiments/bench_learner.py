@@ -10,7 +10,8 @@ lax.scan of --updates updates, state donated), block_until_ready, compile
 excluded. FLOPs come from XLA:CPU's cost analysis of ONE `update` plus one
 `sample` (cost analysis counts a while-loop body once, so the scan's own
 number is not per update; XLA:GPU's does not count cuDNN convolutions). S2P = two streams, four Q heads; DrQ-v2 = one
-stream, two Q heads; paper-default widths.
+stream, two Q heads; MAPLE = one stream, two Q heads, a categorical and two
+parameter policies; paper-default widths.
 """
 from __future__ import annotations
 
@@ -28,10 +29,12 @@ import numpy as np
 
 from experiments import profile_trace
 from s2p_jax import replay as R, train
-from s2p_jax.agents import common, drqv2, s2p_drqv2, s2p_sac
+from s2p_jax.agents import common, drqv2, maple, s2p_drqv2, s2p_sac
 
 # --agents names -> agent modules (each with make_spec / init / update / update_many)
-AGENTS = {"s2p": s2p_drqv2, "drqv2": drqv2, "s2p_sac": s2p_sac}
+AGENTS = {"s2p": s2p_drqv2, "drqv2": drqv2, "s2p_sac": s2p_sac, "maple": maple}
+# per-stream action dims of each agent's unconstrained scheme (default: S2P's (4, 1))
+ACTION_DIMS = {"drqv2": (4,), "maple": (2 + 4,)}
 
 
 def _flops(compiled) -> float:
@@ -70,7 +73,7 @@ def _spec(agent: str, res: int, cfg: common.DrQV2Config):
     obs = (3, res, res, 3)
     if agent not in AGENTS:
         raise ValueError(f"--agents {agent!r}: use one of {', '.join(AGENTS)}")
-    return AGENTS[agent].make_spec(obs, *((4,) if agent == "drqv2" else (4, 1)), config=cfg)
+    return AGENTS[agent].make_spec(obs, *ACTION_DIMS.get(agent, (4, 1)), config=cfg)
 
 
 def _replay(spec, num_envs=2, slots=64, seed=0):

@@ -30,22 +30,23 @@ PRESETS: dict[str, dict] = {
     # The paper's config plus the yaw-shaping deviation that made trapezoid and
     # X-shape learn in our runs (docs/learning.md); not the paper's reward.
     "shaped": dict(reach_orientation_scale=2.0),
-    # Fig. rr_2: ten tasks, S2P-DrQ-v2 vs DrQ-v2, 5 seeds, no force penalty.
+    # Fig. rr_2: ten tasks, S2P-DrQ-v2 vs DrQ-v2 and MAPLE, 5 seeds, no force penalty.
     "fig_benchmark": dict(num_seeds=5),
-    # Fig. rr_force: force-penalised X / V; DrQ-v2 runs its planned AR-1 sequence.
+    # Fig. rr_force: force-penalised X / V; DrQ-v2 runs its planned AR-1 sequence, MAPLE AR 1.
     "fig_force": dict(num_seeds=5, force_penalty=True),
     # Action-repeat ablation: S2P with AR 2 (4 env steps a decision) on force-penalised X / V.
     "ablation_ar": dict(num_seeds=5, force_penalty=True, action_repeat=2),
-    # Fig. rr_sac: S2P on SAC (S2P-SAC) on force-penalised X / V.
+    # Fig. rr_sac: S2P on SAC (S2P-SAC) on force-penalised X / V, against MAPLE (the text
+    # compares them on X); its MAPLE runs have the config of fig_force's.
     "ablation_sac": dict(num_seeds=5, force_penalty=True),
 }
 
 # (tasks, methods) each figure covers.
 GRIDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "fig_benchmark": (TASKS, ("s2p_drqv2", "drqv2")),
-    "fig_force": (("x_shape", "v_shape"), ("s2p_drqv2", "drqv2")),
+    "fig_benchmark": (TASKS, ("s2p_drqv2", "drqv2", "maple")),
+    "fig_force": (("x_shape", "v_shape"), ("s2p_drqv2", "drqv2", "maple")),
     "ablation_ar": (("x_shape", "v_shape"), ("s2p_drqv2",)),
-    "ablation_sac": (("x_shape", "v_shape"), ("s2p_sac",)),
+    "ablation_sac": (("x_shape", "v_shape"), ("s2p_sac", "maple")),
 }
 
 

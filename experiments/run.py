@@ -51,8 +51,9 @@ METHODS = {
     "s2p_drqv2": Method("s2p_jax.agents.s2p_drqv2", "s2p", "s2p_force"),
     "drqv2": Method("s2p_jax.agents.drqv2", "drqv2", "drqv2_planned"),
     "s2p_sac": Method("s2p_jax.agents.s2p_sac", "s2p", "s2p_force"),
+    "maple": Method("s2p_jax.agents.maple", "maple", "maple_force"),
 }
-PLANNED_METHODS = ("maple", "svea")   # SPEC.md s6; add a Method entry when their agent lands
+PLANNED_METHODS = ("svea",)   # SPEC.md s6; add a Method entry when its agent lands
 
 
 # ------------------------------------------------------------------ config
@@ -106,12 +107,14 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "num_seeds": (int, "seeds trained in one compiled program (vmapped, sharded over devices)"),
     "utd": (int, "updates per collected transition (utd * num_envs per vector step)"),
     "batch_size": (int, "replay batch per update"),
-    "force_penalty": (bool, "force-penalised reward; S2P uses (x, y, 0, r)+(z), DrQ-v2 the planned AR-1 sequence"),
+    "force_penalty": (bool, "force-penalised reward; S2P uses (x, y, 0, r)+(z), DrQ-v2 the planned AR-1 "
+                      "sequence, MAPLE (x, y, 0, r) or (z) at AR 1"),
     "terminal_on_success": (bool, "success ends the episode without bootstrap (discount 0); "
                             "default: the paper's truncation, which bootstraps"),
     "reach_orientation_scale": (float, "deviation option (docs/learning.md): k in 1/rad; the reaching "
                                 "reward is multiplied by 1 - tanh(k * orientation error); 0 = the paper"),
-    "action_repeat": (int, "action repeat per primitive (default: 1 for S2P, 2 for DrQ-v2, 1 planned)"),
+    "action_repeat": (int, "action repeat per primitive (default: 1 for S2P, 2 for DrQ-v2 and MAPLE, "
+                      "1 for both under the force penalty)"),
     "eval_every": (int, "env frames between evaluations (also one at 0 and at the end)"),
     "eval_episodes": (int, "deterministic eval episodes per seed (parallel eval envs)"),
     "checkpoint_every": (int, "env frames between checkpoints (also at the end and on SIGINT/SIGTERM)"),
@@ -146,7 +149,7 @@ def _parser() -> argparse.ArgumentParser:
     gpu, smoke = presets.resolve("default"), presets.resolve("smoke")
     p = argparse.ArgumentParser(
         prog="python -m experiments.run",
-        description="Train S2P-DrQ-v2 / DrQ-v2 on an MJX peg-in-hole task. Without --preset: the "
+        description="Train S2P or a baseline on an MJX peg-in-hole task. Without --preset: the "
                     "paper's config ('default') on GPU, the 'smoke' config on CPU.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="presets: " + ", ".join(presets.PRESETS) + "\n"
@@ -398,6 +401,12 @@ def precompile(b: Built, cfg: RunConfig) -> None:
 
 # ------------------------------------------------------------------ outputs
 
+# chunk metrics written above in their own form; every other key of run_chunk's
+# metrics is the agent's (critic_loss, ..., S2P-SAC's alpha_0, MAPLE's alpha_s, ...)
+CHUNK_KEYS = frozenset({"train_return", "train_success", "train_episodes", "env_frames",
+                        "train_reward", "updates"})
+
+
 def _due(every: int, frames: int, prev: int) -> bool:
     return frames // every > prev // every
 
@@ -583,11 +592,8 @@ def main(argv=None) -> str:
                         "fps": round(fps, 2), "chunk_seconds": round(dt, 3),
                         "wall_seconds": round(time.time() - t_start, 1)}
                 updated = bool(m["updates"][i])      # learner metrics are None before the first update
-                for k in ("train_reward", "updates", "critic_loss", "actor_loss", "critic_q",
-                          "critic_target_q", "batch_reward", "stddev", "alpha_loss",
-                          *(f"{x}_{j}" for x in ("alpha", "entropy") for j in range(2))):
-                    if k in m:
-                        line[k] = _scalar(m[k][i]) if updated or k in ("train_reward", "updates") else None
+                for k in ("train_reward", "updates", *sorted(set(m) - CHUNK_KEYS)):
+                    line[k] = _scalar(m[k][i]) if updated or k in ("train_reward", "updates") else None
                 lines.append(line)
             write(lines)
             stopping = stop.signum is not None or (args.stop_after_chunks is not None

@@ -144,6 +144,22 @@ class GaussianActor(nn.Module):
         return mu, lo + 0.5 * (hi - lo) * (jnp.tanh(log_std) + 1.0)
 
 
+class CategoricalActor(nn.Module):
+    """MAPLE's task policy on pixels: trunk -> MLP -> logits over the primitives,
+    clamped to [-logit_bound, logit_bound] as MAPLE's CategoricalPolicy."""
+
+    num_choices: int
+    feature_dim: int = 64
+    hidden_dims: Sequence[int] = (1024, 1024)
+    logit_bound: float = 10.0
+
+    @nn.compact
+    def __call__(self, h: jnp.ndarray) -> jnp.ndarray:
+        f = Trunk(self.feature_dim, name="trunk")(h)
+        logits = MLP(self.hidden_dims, self.num_choices, name="policy")(f)
+        return jnp.clip(logits, -self.logit_bound, self.logit_bound)
+
+
 class QHead(nn.Module):
     """One Q function on (trunk feature, action)."""
 

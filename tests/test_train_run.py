@@ -103,8 +103,8 @@ def test_resume_errors_leave_the_run_alone(runs):
 
 @pytest.mark.parametrize("flag, message", [
     ("--task=hexagon", "unknown task 'hexagon'; allowed: square"),
-    ("--method=ppo", "unknown method 'ppo'; allowed: s2p_drqv2, drqv2, s2p_sac"),
-    ("--method=maple", "not implemented yet"),
+    ("--method=ppo", "unknown method 'ppo'; allowed: s2p_drqv2, drqv2, s2p_sac, maple"),
+    ("--method=svea", "not implemented yet"),
     ("--preset=huge", "unknown preset 'huge'; allowed: default, smoke"),
     ("--num_envs=0", "--num_envs=0 must be an integer"),
     ("--max_episode_steps=21", "not a multiple of the 2 env steps"),

@@ -25,14 +25,15 @@ import jax.numpy as jnp
 from flax import struct
 
 from s2p_jax import replay as R
-from s2p_jax.agents import common, sac
+from s2p_jax.agents import common, maple, sac
 
 
 @dataclasses.dataclass(frozen=True)
 class ToyConfig:
     res: int = 16
     stack: int = 3
-    scheme: str = "s2p"          # "s2p": loc then ins step; "drqv2": one 4-D action, AR 2
+    scheme: str = "s2p"          # "s2p": loc then ins step; "drqv2": one 4-D action, AR 2;
+                                 # "maple": one (one-hot, 4 params) action picks loc or ins, AR 2
     decisions: int = 25          # per episode
     move: float = 0.15           # action -> offset per env step
     eps_align: float = 0.2
@@ -104,6 +105,13 @@ def reward_fn(cfg: ToyConfig, s: ToyState):
     return (r - 10.0) / 10.0, success
 
 
+def maple_dxyz(action):
+    """A MAPLE action (one-hot loc / ins, params): location moves (x, y, z) by params[:3]
+    (the 4th, yaw, is ignored as in the loc primitive), insertion z by params[0]."""
+    p = action[2:]
+    return jnp.where(jnp.argmax(action[:2]) == 1, jnp.array([0.0, 0.0, 1.0]) * p[0], p[:3])
+
+
 def _step_push(cfg, s, dxyz, push):
     """One env step; the frame joins the stack only if `push` (AR keeps one)."""
     n = _physics(cfg, s, dxyz)
@@ -138,8 +146,9 @@ def collect(cfg: ToyConfig, agent, env: ToyState, rng, frames, explore=True):
         newest = jnp.stack([o_loc[:, -1], e1.stack[:, -1]], 1)               # (N, 2, R, R, 3)
     else:
         action = _algo(agent).act(agent, o_loc, 0, k_loc, frames, explore)
-        e1 = jax.vmap(lambda s, a: _step_push(cfg, s, a[:3], False))(env, action)
-        e2 = jax.vmap(lambda s, a: _step_push(cfg, s, a[:3], True))(e1, action)
+        dxyz = jax.vmap(maple_dxyz)(action) if cfg.scheme == "maple" else action[:, :3]
+        e1 = jax.vmap(lambda s, a: _step_push(cfg, s, a, False))(env, dxyz)
+        e2 = jax.vmap(lambda s, a: _step_push(cfg, s, a, True))(e1, dxyz)
         newest = o_loc[:, -1:]
     reward, success = jax.vmap(lambda s: reward_fn(cfg, s))(e2)
     t = env.t + 1
@@ -186,7 +195,9 @@ def make_train_chunk(cfg: ToyConfig, num_envs: int, chunk: int, updates_per_step
 
 
 def _module(spec):
-    """The agent module of a spec: the SAC family (by its config) or DrQ-v2's `common`."""
+    """The agent module of a spec by its config: MAPLE, the SAC family or DrQ-v2's `common`."""
+    if isinstance(spec.config, maple.MAPLEConfig):
+        return maple
     return sac if isinstance(spec.config, sac.SACConfig) else common
 
 
@@ -230,9 +241,11 @@ def make_eval(cfg: ToyConfig, num_envs: int):
 
 
 def toy_spec(cfg: ToyConfig, agent_cfg: common.DrQV2Config):
-    """S2P-DrQ-v2 / DrQ-v2 by scheme; a SACConfig gives S2P-SAC (s2p scheme)."""
+    """S2P-DrQ-v2 / DrQ-v2 / MAPLE by scheme; a SACConfig gives S2P-SAC (s2p scheme)."""
     from s2p_jax.agents import drqv2, s2p_drqv2, s2p_sac
     obs = (cfg.stack, cfg.res, cfg.res, 3)
+    if cfg.scheme == "maple":
+        return maple.make_spec(obs, 2 + 4, agent_cfg)
     if cfg.scheme == "s2p":
         make = s2p_sac.make_spec if isinstance(agent_cfg, sac.SACConfig) else s2p_drqv2.make_spec
         return make(obs, 4, 1, agent_cfg)
