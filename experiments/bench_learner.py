@@ -29,12 +29,12 @@ import numpy as np
 
 from experiments import profile_trace
 from s2p_jax import replay as R, train
-from s2p_jax.agents import common, drqv2, maple, s2p_drqv2, s2p_sac
+from s2p_jax.agents import common, drqv2, maple, s2p_drqv2, s2p_sac, svea
 
 # --agents names -> agent modules (each with make_spec / init / update / update_many)
-AGENTS = {"s2p": s2p_drqv2, "drqv2": drqv2, "s2p_sac": s2p_sac, "maple": maple}
+AGENTS = {"s2p": s2p_drqv2, "drqv2": drqv2, "s2p_sac": s2p_sac, "maple": maple, "svea": svea}
 # per-stream action dims of each agent's unconstrained scheme (default: S2P's (4, 1))
-ACTION_DIMS = {"drqv2": (4,), "maple": (2 + 4,)}
+ACTION_DIMS = {"drqv2": (4,), "maple": (2 + 4,), "svea": (3, 1)}
 
 
 def _flops(compiled) -> float:

@@ -52,8 +52,9 @@ METHODS = {
     "drqv2": Method("s2p_jax.agents.drqv2", "drqv2", "drqv2_planned"),
     "s2p_sac": Method("s2p_jax.agents.s2p_sac", "s2p", "s2p_force"),
     "maple": Method("s2p_jax.agents.maple", "maple", "maple_force"),
+    "svea": Method("s2p_jax.agents.svea", "s2p_sim2real", "s2p_sim2real"),
 }
-PLANNED_METHODS = ("svea",)   # SPEC.md s6; add a Method entry when its agent lands
+PLANNED_METHODS: tuple = ()   # SPEC.md s6: every method has landed; a planned one errors "not implemented yet"
 
 
 # ------------------------------------------------------------------ config
@@ -100,7 +101,8 @@ class RunConfig:
 # flag -> (type, help); defaults come from the preset (printed in --help)
 FLAGS: dict[str, tuple[Any, str]] = {
     "task": (str, f"peg/hole task; one of {', '.join(presets.TASKS)}"),
-    "method": (str, f"one of {', '.join(METHODS)} (planned: {', '.join(PLANNED_METHODS)})"),
+    "method": (str, f"one of {', '.join(METHODS)}"
+               + (f" (planned: {', '.join(PLANNED_METHODS)})" if PLANNED_METHODS else "")),
     "num_envs": (int, "parallel training envs per seed"),
     "frames": (int, "training budget in env frames per seed (rounded up to whole chunks)"),
     "seed": (int, "first seed; seeds are seed, seed+1, ..."),

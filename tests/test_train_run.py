@@ -103,8 +103,7 @@ def test_resume_errors_leave_the_run_alone(runs):
 
 @pytest.mark.parametrize("flag, message", [
     ("--task=hexagon", "unknown task 'hexagon'; allowed: square"),
-    ("--method=ppo", "unknown method 'ppo'; allowed: s2p_drqv2, drqv2, s2p_sac, maple"),
-    ("--method=svea", "not implemented yet"),
+    ("--method=ppo", "unknown method 'ppo'; allowed: s2p_drqv2, drqv2, s2p_sac, maple, svea"),
     ("--preset=huge", "unknown preset 'huge'; allowed: default, smoke"),
     ("--num_envs=0", "--num_envs=0 must be an integer"),
     ("--max_episode_steps=21", "not a multiple of the 2 env steps"),
@@ -115,6 +114,14 @@ def test_bad_flags_one_line(flag, message, tmp_path):
     with pytest.raises(validate.UsageError) as e:
         run.resolve(TINY + [flag, f"--logdir={tmp_path}/x"])
     assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_every_method_is_implemented(tmp_path):
+    """SPEC.md s6's methods have all landed: none errors "not implemented yet"."""
+    assert not run.PLANNED_METHODS
+    for m in run.METHODS:
+        cfg, _ = run.resolve(TINY + [f"--method={m}", f"--logdir={tmp_path}/{m}"])
+        assert cfg.method == m
 
 
 def test_bad_flag_cli_has_no_traceback(tmp_path):
