@@ -13,7 +13,6 @@ import pytest
 import toy_pixel_env as T
 from test_learner_agent import OBS, _batch, _filled_replay, np_mlp, np_q, np_trunk
 from test_learner_sac import np_policy
-from s2p_jax import train
 from s2p_jax.agents import common, maple
 from s2p_jax.agents.maple import MAPLEConfig
 
@@ -190,30 +189,20 @@ def test_vmapped_two_seed_update_equals_single():
 def test_train_loop_runs_maple_without_host_transfers():
     """The compiled loop on test_train's toy env driven by one MAPLE decision: the chosen
     option's move, then a null insertion step that ends the decision (2 frames)."""
-    from test_train import ENV, TCFG, toy_step_stream
+    from test_train import ENV, TINY_AGENT, guarded_chunk, toy_step_stream
 
     def maple_step(state, stream, action):
         return toy_step_stream(toy_step_stream(state, 0, T.maple_dxyz(action)), 1, jnp.zeros(1))
 
     env = dataclasses.replace(ENV, step_stream=maple_step, action_dims=(K + P,))
-    spec = maple.make_spec(ENV.obs_shape, K + P, dataclasses.replace(
-        CFG, batch_size=8, channels=(8, 8), feature_dim=8, hidden_dims=(16,), conv_impl="im2col",
-        num_expl_frames=40, aug_pad=1))
-    init, run_chunk, evaluate = train.make_train(env, maple, spec, TCFG)
-    st = jax.jit(init)(train.seed_keys(0, 2))
-    st, _ = run_chunk(st)
-    st, m = run_chunk(st)                                           # past the warm-up: updates
-    with jax.transfer_guard("disallow"):
-        st, m = run_chunk(st)
-    m = jax.tree.map(np.asarray, m)
+    spec = maple.make_spec(ENV.obs_shape, K + P, dataclasses.replace(CFG, **TINY_AGENT))
+    st, m, _ = guarded_chunk(env, maple, spec)
     assert (m["updates"] > 0).all() and (m["alpha_s"] > 0).all() and (m["alpha_p"] > 0).all()
     assert not np.allclose(m["alpha_s"], 0.1, rtol=0, atol=1e-9)
     rb = st.seeds.replay
     written = np.asarray(rb.action)[:, :, :int(np.asarray(rb.pos).reshape(-1)[0])]
     live = written[~np.asarray(rb.last)[:, :, :written.shape[2]]]
     assert np.isin(live[:, :K], [0.0, 1.0]).all() and (live[:, :K].sum(-1) == 1).all()   # one-hot stored
-    ev, _ = evaluate(st.seeds.agent, train.eval_keys(0, 2, 0))
-    assert np.asarray(ev["eval_success"]).shape == (2,)
 
 
 @pytest.mark.parametrize("force, dims, steps, target_p", [(False, (6,), 2, -4.0), (True, (5,), 1, -3.0)])

@@ -12,7 +12,6 @@ import pytest
 
 import toy_pixel_env as T
 from test_learner_agent import OBS, _batch, _filled_replay, np_mlp, np_q, np_trunk
-from s2p_jax import train
 from s2p_jax.agents import common, s2p_sac, sac
 from s2p_jax.agents.sac import SACConfig
 
@@ -158,21 +157,11 @@ def test_act_samples_while_exploring_and_is_tanh_mean_in_eval():
 
 
 def test_train_loop_runs_s2p_sac_without_host_transfers():
-    from test_train import ENV, TCFG
-    spec = s2p_sac.make_spec(ENV.obs_shape, 4, 1, dataclasses.replace(
-        CFG, batch_size=8, channels=(8, 8), feature_dim=8, hidden_dims=(16,), conv_impl="im2col",
-        num_expl_frames=40, aug_pad=1))
-    init, run_chunk, evaluate = train.make_train(ENV, s2p_sac, spec, TCFG)
-    st = jax.jit(init)(train.seed_keys(0, 2))
-    st, _ = run_chunk(st)
-    st, m = run_chunk(st)                                           # past the warm-up: updates
-    with jax.transfer_guard("disallow"):
-        st, m = run_chunk(st)
-    m = jax.tree.map(np.asarray, m)
+    from test_train import ENV, TINY_AGENT, guarded_chunk
+    spec = s2p_sac.make_spec(ENV.obs_shape, 4, 1, dataclasses.replace(CFG, **TINY_AGENT))
+    _, m, _ = guarded_chunk(ENV, s2p_sac, spec)
     assert (m["updates"] > 0).all() and (m["alpha_0"] > 0).all() and (m["alpha_1"] > 0).all()
     assert not np.allclose(m["alpha_0"], math.exp(math.log(0.1)), rtol=0, atol=1e-9)
-    ev, _ = evaluate(st.seeds.agent, train.eval_keys(0, 2, 0))
-    assert np.asarray(ev["eval_success"]).shape == (2,)
 
 
 def test_cli_builds_s2p_sac(tmp_path):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from test_learner_agent import OBS, _batch, _filled_replay, np_actor, np_encoder, np_noisy, np_q
-from s2p_jax import augment, train
+from s2p_jax import augment
 from s2p_jax.agents import common, s2p_drqv2, svea
 from s2p_jax.agents.svea import SVEAConfig
 
@@ -138,20 +138,10 @@ def test_vmapped_two_seed_update_equals_single():
 
 
 def test_train_loop_runs_svea_without_host_transfers():
-    from test_train import ENV, TCFG
-    spec = svea.make_spec(ENV.obs_shape, 4, 1, dataclasses.replace(
-        CFG, batch_size=8, channels=(8, 8), feature_dim=8, hidden_dims=(16,), conv_impl="im2col",
-        num_expl_frames=40, aug_pad=1))
-    init, run_chunk, evaluate = train.make_train(ENV, svea, spec, TCFG)
-    st = jax.jit(init)(train.seed_keys(0, 2))
-    st, _ = run_chunk(st)
-    st, m = run_chunk(st)                                           # past the warm-up: updates
-    with jax.transfer_guard("disallow"):
-        st, m = run_chunk(st)
-    m = jax.tree.map(np.asarray, m)
+    from test_train import ENV, TINY_AGENT, guarded_chunk
+    spec = svea.make_spec(ENV.obs_shape, 4, 1, dataclasses.replace(CFG, **TINY_AGENT))
+    _, m, _ = guarded_chunk(ENV, svea, spec)
     assert (m["updates"] > 0).all() and np.isfinite(m["critic_loss_strong"]).all()
-    ev, _ = evaluate(st.seeds.agent, train.eval_keys(0, 2, 0))
-    assert np.asarray(ev["eval_success"]).shape == (2,)
 
 
 def test_cli_builds_svea(tmp_path):

@@ -72,6 +72,26 @@ TCFG = train.TrainConfig(num_envs=2, num_seeds=2, chunk_iters=4, utd=1, warmup_f
                          capacity_per_env=40, eval_episodes=3)
 
 
+# tiny learner sizes for the other agents' train-loop tests (their own agent configs)
+TINY_AGENT = dict(batch_size=8, channels=(8, 8), feature_dim=8, hidden_dims=(16,), conv_impl="im2col",
+                  num_expl_frames=40, aug_pad=1)
+
+
+def guarded_chunk(env, agent, spec, tcfg=TCFG):
+    """The compiled loop of `agent` on `env`: two chunks (compiles, then past the warm-up),
+    a third under jax.transfer_guard("disallow"). Returns (state, the third chunk's metrics
+    as numpy, the eval metrics of the final agents)."""
+    init, run_chunk, evaluate = train.make_train(env, agent, spec, tcfg)
+    st = jax.jit(init)(train.seed_keys(0, tcfg.num_seeds))
+    st, _ = run_chunk(st)
+    st, _ = run_chunk(st)
+    with jax.transfer_guard("disallow"):
+        st, m = run_chunk(st)
+    ev, _ = evaluate(st.seeds.agent, train.eval_keys(0, tcfg.num_seeds, 0))
+    assert np.asarray(ev["eval_success"]).shape == (tcfg.num_seeds,)
+    return st, jax.tree.map(np.asarray, m), ev
+
+
 @pytest.fixture(scope="module")
 def fns():
     return train.make_train(ENV, common, SPEC, TCFG)
