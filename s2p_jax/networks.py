@@ -23,7 +23,7 @@ def _dense(features: int, name: str | None = None) -> nn.Dense:
     return nn.Dense(features, kernel_init=_linear_init, bias_init=_zeros, name=name)
 
 
-CONV_IMPLS = ("xla", "im2col")
+CONV_IMPLS = ("xla", "im2col", "im2col_first")
 
 
 class Conv3x3S2(nn.Module):
@@ -34,7 +34,9 @@ class Conv3x3S2(nn.Module):
     stays fast inside lax.scan on XLA:CPU, where the conv gradient is ~10x
     slower inside a loop body than outside (measured, jax 0.10.2). Channel-
     padded and NCHW variants of "xla" were measured on an H100 and removed
-    (docs/benchmarks.md).
+    (docs/benchmarks.md). The Encoder's "im2col_first" is im2col for the first
+    layer only (9 input channels, where cuDNN falls back to generic kernels and
+    the input preparation can fuse into the patch build) and "xla" after it.
     """
 
     features: int
@@ -64,6 +66,15 @@ class Conv3x3S2(nn.Module):
         return y + b.astype(dtype)
 
 
+def layer_impl(conv_impl: str, layer: int) -> str:
+    """The Conv3x3S2 impl of encoder layer `layer` under the Encoder's `conv_impl`."""
+    if conv_impl not in CONV_IMPLS:
+        raise ValueError(f"conv_impl {conv_impl!r}: use one of {', '.join(CONV_IMPLS)}")
+    if conv_impl == "im2col_first":
+        return "im2col" if layer == 0 else "xla"
+    return conv_impl
+
+
 class Encoder(nn.Module):
     """Conv stack on a uint8 frame stack (..., S, H, W, 3) -> flat features.
 
@@ -84,7 +95,7 @@ class Encoder(nn.Module):
         x = jnp.moveaxis(x, 1, 3).reshape((-1, h, w, s * c))  # (B, H, W, S*3)
         x = x.astype(jnp.float32) / 255.0 - 0.5
         for i, ch in enumerate(self.channels):
-            x = nn.relu(Conv3x3S2(ch, self.conv_dtype, self.conv_impl, name=f"conv_{i}")(x))
+            x = nn.relu(Conv3x3S2(ch, self.conv_dtype, layer_impl(self.conv_impl, i), name=f"conv_{i}")(x))
         x = x.astype(jnp.float32)
         return x.reshape((*batch, -1))
 

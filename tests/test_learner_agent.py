@@ -211,7 +211,7 @@ def test_bf16_conv_runs():
     assert out.params["encoder"]["conv_0"]["kernel"].dtype == jnp.float32
 
 
-@pytest.mark.parametrize("impl", ["im2col"])
+@pytest.mark.parametrize("impl", ["im2col", "im2col_first"])
 def test_conv_impls_equal_xla_conv_and_its_gradient(impl):
     """Every conv_impl is the same function of the same params (value and kernel gradient)."""
     from s2p_jax.networks import Encoder
