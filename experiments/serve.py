@@ -1,0 +1,539 @@
+"""Serve a trained policy over HTTP: frames in, action out (SPEC.md s7; docs/serving.md).
+
+    python -m experiments.serve RUN_DIR [--host 127.0.0.1 --port 8765 --step N]
+
+Loads the run's config.json and the latest (or --step) orbax checkpoint
+read-only, keeps only the agent's encoder and actor params (frozen: the
+paper's transfer), and serves the deterministic policy (`act(...,
+explore=False)`: the actor's mean; tanh(mean) for S2P-SAC, argmax option and
+tanh(mean) of its params for MAPLE).
+
+Protocol (stdlib `http.server`, one thread per request):
+
+  GET  /info                 JSON: method, task, scheme, streams, obs shape/dtype,
+                             checkpoint step, the command mapping
+  POST /act?stream=NAME      body: `numpy.save` bytes of uint8 frames (S, H, W, 3),
+                             or a batch (N, S, H, W, 3); oldest frame first
+                             -> JSON {"action", "command", "target_offset", ...}
+
+`command` is what the sim's env would receive, one row (a_x, a_y, a_z, a_r)
+per env step of the primitive (SchemeEnv._commands: sub-steps, action
+repeat, MAPLE's option); `target_offset` is that row times (pos, pos, pos,
+yaw) action scale, in metres / radians. Bad input -> HTTP 400 {"error": one
+line}. `PolicyClient(url)` is the robot-side client (urllib only).
+"""
+from __future__ import annotations
+
+import mjx_envs  # noqa: F401  (XLA flags before jax)
+
+import argparse
+import dataclasses
+import importlib
+import io
+import json
+import os
+import sys
+import threading
+import time
+import types
+import urllib.error
+import urllib.parse
+import urllib.request
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from s2p_jax.checkpoint import CheckpointError
+
+COMPONENTS = ("a_x", "a_y", "a_z", "a_r")
+UNITS = ("m", "m", "m", "rad")
+DEFAULT_MAX_BATCH = 64
+
+
+class RequestError(ValueError):
+    """A bad request (HTTP 400); one-line message naming the bad value and the allowed ones."""
+
+
+class PolicyError(RuntimeError):
+    """The server answered with an error (client side)."""
+
+
+def stream_names(scheme) -> tuple[str, ...]:
+    """The scheme's own stream names if it defines them, else location/insertion (two
+    primitives: S2P's schemes) or policy (one: DrQ-v2, MAPLE)."""
+    names = getattr(scheme, "stream_names", None)
+    if names:
+        return tuple(names)
+    n = len(scheme.streams)
+    if n == 1:
+        return ("policy",)
+    if n == 2:
+        return ("location", "insertion")
+    return tuple(f"stream{i}" for i in range(n))
+
+
+def freeze(agent_state):
+    """The agent state with only params['encoder'] and params['actor'] (own copies);
+    critic, target critic, temperatures and optimiser states dropped (None)."""
+    params = {k: jax.tree.map(lambda x: jnp.array(np.asarray(x)), agent_state.params[k])
+              for k in ("encoder", "actor")}
+    drop = {f.name: None for f in dataclasses.fields(agent_state) if f.name not in ("params", "spec")}
+    return agent_state.replace(params=params, **drop)
+
+
+class Policy:
+    """The frozen deterministic policy of one seed, plus the scheme's command mapping.
+
+    `act(frames, stream)` is one jitted program per (stream, batch size); it
+    runs the agent module's own `act(..., explore=False)` and the scheme env's
+    `_commands`, so the server and the training loop cannot disagree.
+    """
+
+    def __init__(self, method: str, agent_module, agent_state, scheme_env, env_config,
+                 meta: dict, max_batch: int = DEFAULT_MAX_BATCH):
+        self.method = method
+        self.agent = agent_module
+        self.frozen = freeze(agent_state)
+        self.spec = agent_state.spec
+        self.scheme_env = scheme_env
+        self.scheme = scheme_env.scheme
+        self.env_config = env_config
+        self.meta = dict(meta)
+        self.max_batch = int(max_batch)
+        self.names = stream_names(self.scheme)
+        if len(self.names) != self.spec.num_streams:
+            raise ValueError(f"scheme {self.scheme.name!r} has {len(self.names)} streams, "
+                             f"the agent {self.spec.num_streams}")
+        self.obs_shape = tuple(int(x) for x in self.spec.obs_shape)
+        self.scales = np.array([env_config.pos_action_scale] * 3 + [env_config.yaw_action_scale], np.float32)
+        self._fn = jax.jit(self._forward, static_argnums=2)
+        self._lock = threading.Lock()
+        self.batch_sizes: set[tuple[str, int]] = set()
+
+    # ---- the compiled program
+    def _forward(self, frozen, obs, stream: int):
+        action = self.agent.act(frozen, obs, stream, jax.random.PRNGKey(0), jnp.int32(0), False)
+        cmds = jax.vmap(lambda a: self.scheme_env._commands(stream, a))(action)   # (N, env_steps, 4)
+        # PegInHole.step clips the command to [-1, 1], then scales it into target offsets
+        offsets = jnp.clip(cmds, -1.0, 1.0) * jnp.asarray(self.scales)
+        return action, cmds, offsets
+
+    # ---- validation
+    def stream_index(self, stream) -> int:
+        if stream is None:
+            raise RequestError(f"no stream given (?stream=NAME); allowed: {', '.join(self.names)}")
+        if stream not in self.names:
+            raise RequestError(f"unknown stream {stream!r}; allowed: {', '.join(self.names)}")
+        return self.names.index(stream)
+
+    def check_frames(self, frames) -> tuple[np.ndarray, bool]:
+        """(N, S, H, W, 3) uint8 frames and whether the request was batched."""
+        frames = np.asarray(frames)
+        if frames.dtype != np.uint8:
+            raise RequestError(f"frames dtype {frames.dtype} not allowed; expected uint8")
+        shape, want = tuple(frames.shape), self.obs_shape
+        if shape == want:
+            return frames[None], False
+        if len(shape) == len(want) + 1 and shape[1:] == want:
+            if not 1 <= shape[0] <= self.max_batch:
+                raise RequestError(f"batch size {shape[0]} not allowed; expected 1..{self.max_batch}")
+            return frames, True
+        raise RequestError(f"frames shape {shape} not allowed; expected {want} (S, H, W, 3) "
+                           f"or (N, {', '.join(map(str, want))}) with N in 1..{self.max_batch}")
+
+    # ---- acting
+    def act(self, frames, stream: str) -> dict:
+        """{'action' (N, A) or (A,), 'command' (..., env_steps, 4), 'target_offset' (same)} numpy."""
+        s = self.stream_index(stream)
+        obs, batched = self.check_frames(frames)
+        with self._lock:
+            self.batch_sizes.add((stream, obs.shape[0]))
+        action, cmds, offsets = jax.device_get(self._fn(self.frozen, jnp.asarray(obs), s))
+        out = {"action": action, "command": cmds, "target_offset": offsets}
+        return out if batched else {k: v[0] for k, v in out.items()}
+
+    def warm(self, batch: int = 1) -> None:
+        """Compile every stream's program for `batch` frame stacks."""
+        for name in self.names:
+            self.act(np.zeros((batch, *self.obs_shape), np.uint8), name)
+
+    def compiled_programs(self) -> int:
+        return self._fn._cache_size()
+
+    # ---- metadata
+    def info(self) -> dict:
+        cfg = self.env_config
+        streams = []
+        for i, (name, prim) in enumerate(zip(self.names, self.scheme.streams)):
+            streams.append({
+                "name": name, "index": i, "action_dim": int(prim.action_dim),
+                "dims": [COMPONENTS[d] for d in prim.dims],
+                "sub_steps": [[COMPONENTS[d] for d in sub] for sub in prim.sub_steps],
+                "repeat": int(prim.repeat), "env_steps": int(prim.env_steps),
+                "options": None if prim.options is None else [[COMPONENTS[d] for d in o] for o in prim.options],
+            })
+        return {
+            "method": self.method, "task": self.meta.get("task"), "scheme": self.scheme.name,
+            "force_penalty": self.meta.get("force_penalty"),
+            "deterministic": True,
+            "frozen": ["encoder", "actor"],
+            "streams": streams,
+            "decision_order": list(self.names),
+            "obs": {"shape": list(self.obs_shape), "dtype": "uint8", "batch_shape": ["N", *self.obs_shape],
+                    "max_batch": self.max_batch, "layout": "(S, H, W, RGB) frame stack, oldest frame first",
+                    "body": "numpy.save bytes (allow_pickle=False)"},
+            "checkpoint": self.meta.get("checkpoint"),
+            "run_dir": self.meta.get("run_dir"),
+            "seed": self.meta.get("seed"),
+            "command": {
+                "components": list(COMPONENTS), "units": list(UNITS),
+                "pos_action_scale": float(cfg.pos_action_scale), "yaw_action_scale": float(cfg.yaw_action_scale),
+                "rows": "one per env step of the primitive: its sub-steps (a plan) x repeat",
+                "mapping": "command[dims] = action (with options: the argmax option's dims = the first "
+                           "params); other components 0",
+                "target_offset": "clip(command, -1, 1) * (pos, pos, pos, yaw) scale: metres along the "
+                                 "base-frame x, y, z and radians of yaw, relative to the peg tip's current "
+                                 "position and yaw",
+                "sim_clamps": {"workspace_low_m": list(cfg.workspace_low), "workspace_high_m": list(cfg.workspace_high),
+                               "relative_to": "the hole's surface centre", "yaw_limit_rad": float(cfg.yaw_limit)},
+                "env_step_seconds": float(cfg.timestep * cfg.substeps),
+            },
+        }
+
+
+# ------------------------------------------------------------------ loading
+
+def _read_config(run_dir: str) -> dict:
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.isfile(path):
+        raise CheckpointError(f"{run_dir} is not a run directory (missing config.json)")
+    try:
+        with open(path) as fh:
+            saved = json.load(fh)["run"]
+    except (ValueError, KeyError, TypeError) as e:
+        raise CheckpointError(f"{path} is unreadable ({type(e).__name__}: {e})") from None
+    saved.setdefault("augment_at_gather", False)   # as experiments.run._load_config
+    return saved
+
+
+def _run_config(saved: dict, path: str):
+    from experiments import run
+    fields = {f.name for f in dataclasses.fields(run.RunConfig)}
+    try:
+        cfg = run.RunConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in saved.items() if k in fields})
+    except TypeError as e:
+        raise CheckpointError(f"{path} is unreadable ({e})") from None
+    if cfg.method not in run.METHODS:
+        raise CheckpointError(f"method {cfg.method!r} of {path} cannot be served; supported: "
+                              f"{', '.join(run.METHODS)}")
+    return cfg
+
+
+def load_policy(run_dir: str, step: int | None = None, seed_index: int = 0,
+                max_batch: int = DEFAULT_MAX_BATCH) -> Policy:
+    """The frozen policy of `run_dir`'s checkpoint `step` (latest if None), seed `seed_index`.
+
+    Read-only: nothing in run_dir is created or changed. Raises CheckpointError
+    (one line) for a missing run, config or checkpoint, or an unreadable one.
+    """
+    from experiments import run
+    from s2p_jax import checkpoint as ckpt_lib, train
+    run_dir = os.path.abspath(run_dir)
+    if not os.path.isdir(run_dir):
+        raise CheckpointError(f"no run directory {run_dir}")
+    saved = _read_config(run_dir)
+    cfg = _run_config(saved, os.path.join(run_dir, "config.json"))
+    if not 0 <= seed_index < cfg.num_seeds:
+        raise ValueError(f"--seed_index={seed_index} not allowed; the run has seeds 0..{cfg.num_seeds - 1} "
+                         f"(seed {cfg.seed}..{cfg.seed + cfg.num_seeds - 1})")
+    ckpt_dir = os.path.join(run_dir, "checkpoints")
+    ckpt = ckpt_lib.Checkpointer(ckpt_dir, create=False)
+    try:
+        steps = sorted(ckpt.all_steps())
+        if not steps:
+            raise CheckpointError(f"no checkpoint in {ckpt_dir}")
+        if step is not None and step not in steps:
+            raise CheckpointError(f"no checkpoint step {step} in {ckpt_dir}; steps: {', '.join(map(str, steps))}")
+        step = steps[-1] if step is None else step
+        b = run.build(cfg)
+        abstract = jax.eval_shape(b.init, train.seed_keys(cfg.seed, cfg.num_seeds))
+        try:
+            state, meta = ckpt.restore(abstract, step)
+        except CheckpointError as e:
+            others = [s for s in steps if s != step]
+            hint = f"; other steps: {', '.join(map(str, others))} (--step)" if others else ""
+            raise CheckpointError(f"{e}{hint}") from None
+    finally:
+        ckpt.close()
+    agent_state = jax.tree.map(lambda x: x[seed_index], state.seeds.agent)
+    del state
+    info = {"task": cfg.task, "force_penalty": cfg.force_penalty, "run_dir": run_dir,
+            "seed": cfg.seed + seed_index,
+            "checkpoint": {"step": int(step), "frames": meta.get("frames"), "steps": steps}}
+    module = importlib.import_module(run.METHODS[cfg.method].agent)
+    return Policy(cfg.method, module, agent_state, b.env, b.env.env.config, info, max_batch=max_batch)
+
+
+def untrained_policy(method: str = "s2p_drqv2", task: str = "square", preset: str = "default",
+                     force_penalty: bool = False, action_repeat: int | None = None, image_size: int | None = None,
+                     seed: int = 0, max_batch: int = DEFAULT_MAX_BATCH) -> Policy:
+    """A freshly initialised (untrained) policy of `preset`'s network and image size: the
+    same program as a trained run of that config, for client plumbing and latency. No
+    MJX env is built (the command mapping needs only the scheme and the env config)."""
+    from experiments import presets, run
+    from mjx_envs import env as env_lib, wrappers
+    values = run.resolve_seed_updates(presets.resolve(preset))
+    fields = {f.name for f in dataclasses.fields(run.RunConfig)}
+    values.update(method=method, task=task, force_penalty=force_penalty, action_repeat=action_repeat, seed=seed)
+    if image_size is not None:
+        values["image_size"] = image_size
+    if method not in run.METHODS:
+        raise ValueError(f"unknown method {method!r}; allowed: {', '.join(run.METHODS)}")
+    cfg = run.RunConfig(preset=preset, **{k: v for k, v in values.items() if k in fields})
+    scheme = run._scheme(cfg)
+    spec = run._spec(cfg, scheme)
+    module = importlib.import_module(run.METHODS[method].agent)
+    env_config = env_lib.EnvConfig(task=task, observation="pixels", image_size=cfg.image_size,
+                                   max_episode_steps=cfg.max_episode_steps)
+    scheme_env = wrappers.SchemeEnv(types.SimpleNamespace(config=env_config), scheme)  # commands only
+    info = {"task": task, "force_penalty": force_penalty, "run_dir": None, "seed": seed,
+            "checkpoint": None, "untrained": True}
+    state = jax.jit(module.init, static_argnums=1)(jax.random.PRNGKey(seed), spec)
+    return Policy(method, module, state, scheme_env, env_config, info, max_batch=max_batch)
+
+
+# ------------------------------------------------------------------ server
+
+def _json(obj) -> bytes:
+    return (json.dumps(obj) + "\n").encode()
+
+
+class _Handler(BaseHTTPRequestHandler):
+    protocol_version = "HTTP/1.1"
+    policy: Policy = None        # set by make_server
+    verbose: bool = False
+
+    def log_message(self, fmt, *args):   # quiet unless --verbose
+        if self.verbose:
+            super().log_message(fmt, *args)
+
+    def _send(self, code: int, payload: dict) -> None:
+        body = _json(payload)
+        self.send_response(code)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def _error(self, code: int, message: str) -> None:
+        self._send(code, {"error": " ".join(str(message).split())})
+
+    def do_GET(self):
+        path = urllib.parse.urlparse(self.path).path
+        if path == "/info":
+            self._send(200, self.policy.info())
+        else:
+            self._error(404, f"unknown path {path!r} for GET; allowed: GET /info, POST /act?stream=NAME")
+
+    def do_POST(self):
+        url = urllib.parse.urlparse(self.path)
+        length = self.headers.get("Content-Length")
+        n = int(length) if length and length.isdigit() else None
+        if url.path != "/act":
+            if n:
+                self.rfile.read(n)
+            return self._error(404, f"unknown path {url.path!r} for POST; allowed: POST /act?stream=NAME, GET /info")
+        if n is None:
+            self.close_connection = True
+            return self._error(411, "no Content-Length; send the frames as numpy.save bytes")
+        p = self.policy
+        limit = p.max_batch * int(np.prod(p.obs_shape)) + 4096
+        if n > limit:
+            self.close_connection = True
+            return self._error(413, f"body of {n} bytes not allowed; at most {limit} "
+                                    f"({p.max_batch} uint8 frame stacks {p.obs_shape})")
+        body = self.rfile.read(n)
+        stream = urllib.parse.parse_qs(url.query).get("stream", [None])[0]
+        try:
+            p.stream_index(stream)
+            try:
+                frames = np.load(io.BytesIO(body), allow_pickle=False)
+            except Exception as e:
+                raise RequestError(f"body is not a .npy array ({type(e).__name__}: {e}); "
+                                   f"expected numpy.save bytes of uint8 {p.obs_shape}") from None
+            if not isinstance(frames, np.ndarray):
+                raise RequestError(f"body is a {type(frames).__name__}, not one .npy array")
+            t0 = time.perf_counter()
+            out = p.act(frames, stream)
+            dt = time.perf_counter() - t0
+        except RequestError as e:
+            return self._error(400, str(e))
+        except Exception as e:   # a bug, not the client's fault
+            return self._error(500, f"{type(e).__name__}: {e}")
+        self._send(200, {"stream": stream, "batched": out["action"].ndim == 2,
+                         "step": (p.meta.get("checkpoint") or {}).get("step"),
+                         "action": out["action"].tolist(), "command": out["command"].tolist(),
+                         "target_offset": out["target_offset"].tolist(),
+                         "compute_ms": round(1e3 * dt, 3)})
+
+
+def make_server(policy: Policy, host: str = "127.0.0.1", port: int = 8765,
+                verbose: bool = False) -> ThreadingHTTPServer:
+    """A ThreadingHTTPServer for `policy` (port 0 = a free port; see server.server_address)."""
+    handler = type("PolicyHandler", (_Handler,), {"policy": policy, "verbose": verbose})
+    server = ThreadingHTTPServer((host, port), handler)
+    server.daemon_threads = True
+    return server
+
+
+# ------------------------------------------------------------------ client
+
+class PolicyClient:
+    """Robot-side client (stdlib only): `info()` and `act(frames, stream)`.
+
+    >>> c = PolicyClient("http://127.0.0.1:8765")
+    >>> out = c.act(frames, "location")   # frames: uint8 (S, H, W, 3) or (N, S, H, W, 3)
+    >>> out["action"], out["command"], out["target_offset"]
+    """
+
+    def __init__(self, url: str, timeout: float = 30.0):
+        self.url = url.rstrip("/")
+        self.timeout = timeout
+
+    def _request(self, req) -> dict:
+        try:
+            with urllib.request.urlopen(req, timeout=self.timeout) as r:
+                return json.loads(r.read())
+        except urllib.error.HTTPError as e:
+            raw = e.read()
+            try:
+                msg = json.loads(raw)["error"]
+            except Exception:
+                msg = raw.decode(errors="replace").strip() or e.reason
+            raise PolicyError(f"HTTP {e.code}: {msg}") from None
+
+    def info(self) -> dict:
+        return self._request(urllib.request.Request(self.url + "/info"))
+
+    def act(self, frames, stream: str) -> dict:
+        """{'action', 'command', 'target_offset'} as float32 numpy arrays, plus the reply's metadata."""
+        buf = io.BytesIO()
+        np.save(buf, np.asarray(frames), allow_pickle=False)
+        req = urllib.request.Request(f"{self.url}/act?{urllib.parse.urlencode({'stream': stream})}",
+                                     data=buf.getvalue(), method="POST",
+                                     headers={"Content-Type": "application/x-npy"})
+        out = self._request(req)
+        for k in ("action", "command", "target_offset"):
+            out[k] = np.asarray(out[k], np.float32)
+        return out
+
+
+# ------------------------------------------------------------------ bench
+
+def bench(policy: Policy, url: str, n: int = 100, batch: int = 1, seed: int = 0) -> list[dict]:
+    """Median / p90 latency per stream: HTTP round trip via PolicyClient (npy encode, POST,
+    act, JSON decode) and the in-process policy.act, on random uint8 frames."""
+    rng = np.random.default_rng(seed)
+    client = PolicyClient(url)
+    frames = rng.integers(0, 256, (batch, *policy.obs_shape), dtype=np.uint8)
+    if batch == 1:
+        frames = frames[0]
+    rows = []
+    for name in policy.names:
+        for _ in range(5):
+            client.act(frames, name)
+        http, local = [], []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            client.act(frames, name)
+            http.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            policy.act(frames, name)
+            local.append(time.perf_counter() - t0)
+        rows.append({"stream": name, "batch": batch, "n": n,
+                     "http_ms_median": 1e3 * float(np.median(http)), "http_ms_p90": 1e3 * float(np.percentile(http, 90)),
+                     "act_ms_median": 1e3 * float(np.median(local)), "act_ms_p90": 1e3 * float(np.percentile(local, 90))})
+    return rows
+
+
+# ------------------------------------------------------------------ CLI
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.serve",
+                                description="Serve a run's frozen deterministic policy over HTTP "
+                                            "(GET /info, POST /act?stream=NAME); see docs/serving.md.")
+    p.add_argument("run_dir", nargs="?", help="a run directory of experiments.run (config.json, checkpoints/)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8765, help="0 = a free port (printed)")
+    p.add_argument("--step", type=int, default=None, help="checkpoint step (chunks done) [default: latest]")
+    p.add_argument("--seed_index", type=int, default=0, help="which of the run's seeds [default: 0]")
+    p.add_argument("--max_batch", type=int, default=DEFAULT_MAX_BATCH, help="largest N of a batched request")
+    p.add_argument("--bench", type=int, default=0, metavar="N",
+                   help="time N batch-1 requests per stream against the started server, print, exit")
+    p.add_argument("--bench_batch", type=int, default=1, help="frame stacks per --bench request")
+    p.add_argument("--untrained", action="store_true",
+                   help="no RUN_DIR: a freshly initialised policy of --preset (client plumbing, latency)")
+    p.add_argument("--preset", default="default", help="with --untrained: the config [default: default]")
+    p.add_argument("--method", default="s2p_drqv2", help="with --untrained")
+    p.add_argument("--task", default="square", help="with --untrained")
+    p.add_argument("--force_penalty", action="store_true", help="with --untrained: the force scheme")
+    p.add_argument("--verbose", action="store_true", help="log every request")
+    return p
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(sys.argv[1:] if argv is None else list(argv))
+    from experiments import compile_cache
+    compile_cache.enable()
+    try:
+        if args.max_batch < 1 or args.bench < 0 or args.bench_batch < 1:
+            raise ValueError(f"--max_batch={args.max_batch}, --bench={args.bench}, --bench_batch="
+                             f"{args.bench_batch}: need max_batch >= 1, bench >= 0, bench_batch >= 1")
+        if args.untrained:
+            if args.run_dir:
+                raise ValueError("give RUN_DIR or --untrained, not both")
+            policy = untrained_policy(args.method, args.task, args.preset, args.force_penalty,
+                                      max_batch=args.max_batch)
+        elif not args.run_dir:
+            raise ValueError("RUN_DIR missing (or pass --untrained)")
+        else:
+            policy = load_policy(args.run_dir, args.step, args.seed_index, args.max_batch)
+    except (CheckpointError, ValueError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    policy.warm(1)
+    warm_s = time.perf_counter() - t0
+    server = make_server(policy, args.host, args.port, args.verbose)
+    host, port = server.server_address[:2]
+    url = f"http://{host}:{port}"
+    info = policy.info()
+    ck = info["checkpoint"]
+    source = f"{info['run_dir']} step {ck['step']}" if ck else f"an untrained {args.preset} config"
+    print(f"serving {info['method']} ({info['scheme']}: {', '.join(policy.names)}) of {source} at {url} "
+          f"on {jax.devices()[0].platform} (batch-1 programs compiled in {warm_s:.1f} s)", flush=True)
+    if args.bench:
+        thread = threading.Thread(target=server.serve_forever, daemon=True)
+        thread.start()
+        try:
+            for r in bench(policy, url, args.bench, args.bench_batch):
+                print(f"bench {r['stream']}: batch {r['batch']}, {r['n']} requests: HTTP round trip "
+                      f"median {r['http_ms_median']:.2f} ms (p90 {r['http_ms_p90']:.2f}); in-process act "
+                      f"median {r['act_ms_median']:.2f} ms (p90 {r['act_ms_p90']:.2f})", flush=True)
+        finally:
+            server.shutdown()
+            server.server_close()
+        return 0
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
