@@ -21,7 +21,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from mjx_envs import osc, render, scene, shapes
+from mjx_envs import osc, randomize, render, scene, shapes
 
 # Nominal arm pose: peg tip 40 mm above the hole centre, peg upright, yaw 0
 # (solved once with C MuJoCo on the planar sub-chain q2, q4, q6, q7).
@@ -74,6 +74,9 @@ class EnvConfig:
     shadows: bool = False
     osc: osc.OSCConfig = osc.OSCConfig()
     reward: RewardConfig = RewardConfig()
+    # Ranges of the curriculum domain randomisation (mjx_envs.randomize); None: the env
+    # cannot randomise. A reset randomises only when given a strength (see `reset`).
+    domain_randomization: randomize.DomainRandomization | None = None
 
     def scene_config(self) -> scene.SceneConfig:
         return scene.SceneConfig(task=self.task, clearance=self.clearance, timestep=self.timestep,
@@ -93,6 +96,8 @@ class EnvConfig:
             raise ValueError(f"image_size={self.image_size!r} must be in [8, 512]")
         if self.timestep <= 0:
             raise ValueError(f"timestep={self.timestep!r} must be > 0")
+        if self.domain_randomization is not None:
+            self.domain_randomization.validate()
         if self.reward.reach_orientation_scale < 0:
             raise ValueError(f"reach_orientation_scale={self.reward.reach_orientation_scale!r} "
                              "must be >= 0 (0: the paper's reaching stage)")
@@ -114,6 +119,13 @@ class PegInHole:
     With `observation="pixels"` the observation is the wrist camera's uint8 RGB
     frame (H, W, 3) from `mjx_envs.render`; the per-env `RenderParams` live in
     `State.info["render_params"]` so domain randomisation never recompiles.
+    A reset with a randomisation strength (`reset(rng, dr_strength=s)`) also puts
+    per-env model fields, OSC stiffness and a command gain in `State.info`
+    ("dr_pair_friction", "dr_dof_damping", "dr_osc_kp", "dr_action_gain"); `step`
+    runs the physics of a model with those fields replaced (vmapped over envs,
+    they are batched: MuJoCo Playground's per-env models), the OSC with that Kp,
+    and scales the action's target offsets by the gain. A state without them
+    steps the compiled-in default model and gains.
     """
 
     def __init__(self, config: EnvConfig = EnvConfig()):
@@ -169,18 +181,52 @@ class PegInHole:
             return self.state_obs(data)
         return render.render(self.render_tables, info["render_params"], data)
 
+    # ----- domain randomisation -----
+    def sample_randomization(self, key: jax.Array, strength) -> tuple[render.RenderParams | None,
+                                                                       randomize.Dynamics]:
+        """Per-env render params (None without pixels) and dynamics at `strength` in [0, 1]."""
+        dr = self.config.domain_randomization
+        if dr is None:
+            raise ValueError("this env has no domain randomisation ranges: "
+                             "EnvConfig(domain_randomization=randomize.DomainRandomization())")
+        k_render, k_dyn = jax.random.split(key)
+        params = (None if self.render_tables is None
+                  else randomize.sample_render_params(k_render, self.render_tables, dr, strength))
+        return params, randomize.sample_dynamics(k_dyn, self.mjx_model, self.config.osc, dr, strength)
+
+    def physics(self, info: dict) -> tuple[mjx.Model, osc.OSCConfig, jax.Array | None]:
+        """This env's model, OSC gains and command gain: the defaults (gain None) or its randomised ones."""
+        dyn = randomize.Dynamics.from_info(info)
+        if dyn is None:
+            return self.mjx_model, self.config.osc, None
+        model = self.mjx_model.replace(pair_friction=dyn.pair_friction, dof_damping=dyn.dof_damping)
+        gains = dataclasses.replace(self.config.osc, kp_pos=dyn.osc_kp[0], kp_rot=dyn.osc_kp[1])
+        return model, gains, dyn.action_gain
+
     # ----- reset -----
-    def reset(self, rng: jax.Array, render_params: render.RenderParams | None = None) -> State:
-        """A random start (SPEC.md section 1); `render_params` default to the model's look."""
+    def reset(self, rng: jax.Array, render_params: render.RenderParams | None = None,
+              dr_strength=None) -> State:
+        """A random start (SPEC.md section 1); `render_params` default to the model's look.
+
+        `dr_strength` (a scalar in [0, 1], may be traced): sample this env's
+        domain randomisation at that strength (needs `EnvConfig.domain_randomization`);
+        None: no randomisation and no "dr_*" info keys. The start pose does not
+        depend on it (the randomisation key is folded from `rng`).
+        """
         cfg = self.config
+        dyn = None
+        if dr_strength is not None:
+            params, dyn = self.sample_randomization(jax.random.fold_in(rng, 0xD0), dr_strength)
+            render_params = params if render_params is None else render_params
         rng, key_pos, key_yaw = jax.random.split(rng, 3)
         offset = jax.random.uniform(key_pos, (3,), minval=-1.0, maxval=1.0) * jnp.asarray(cfg.reset_pos_range)
         yaw = jax.random.uniform(key_yaw, (), minval=-cfg.reset_yaw_range, maxval=cfg.reset_yaw_range)
         return self.state_at(jnp.array([0.0, 0.0, cfg.nominal_tip_height]) + offset, yaw, rng,
-                             render_params)
+                             render_params, dyn)
 
     def state_at(self, tip_offset: jax.Array, yaw: jax.Array, rng: jax.Array | None = None,
-                 render_params: render.RenderParams | None = None) -> State:
+                 render_params: render.RenderParams | None = None,
+                 dynamics: randomize.Dynamics | None = None) -> State:
         """The start state with the peg tip at hole-top centre + tip_offset and this yaw (IK)."""
         rng = jax.random.PRNGKey(0) if rng is None else rng
         tip_des = jnp.asarray(self.hole_top) + jnp.asarray(tip_offset)
@@ -195,6 +241,8 @@ class PegInHole:
                 "target_yaw": yaw}
         if self.render_tables is not None:
             info["render_params"] = render_params if render_params is not None else self.default_render_params()
+        if dynamics is not None:
+            info.update(dynamics.to_info())
         metrics = self._metrics(data, jnp.zeros(3), blowup=jnp.zeros((), bool))
         reward, _ = self.reward(data, jnp.zeros(3))
         return State(data=data, obs=self.observe(data, info), reward=reward,
@@ -209,18 +257,20 @@ class PegInHole:
         rot = data.xmat[self.scene.peg_body]
         yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
         hole = jnp.asarray(self.hole_top)
-        target_pos = jnp.clip(tip + cfg.pos_action_scale * action[:3],
+        model, gains, gain = self.physics(state.info)
+        command = action if gain is None else action * jnp.concatenate([jnp.repeat(gain[:1], 3), gain[1:]])
+        target_pos = jnp.clip(tip + cfg.pos_action_scale * command[:3],
                               hole + jnp.asarray(cfg.workspace_low), hole + jnp.asarray(cfg.workspace_high))
-        target_yaw = jnp.clip(yaw + cfg.yaw_action_scale * action[3], -cfg.yaw_limit, cfg.yaw_limit)
+        target_yaw = jnp.clip(yaw + cfg.yaw_action_scale * command[3], -cfg.yaw_limit, cfg.yaw_limit)
         target_rot = osc.yaw_rotation(target_yaw)
 
         def control(d):
-            tau = osc.osc_torque(cfg.osc, self.mjx_model, d, self.scene.tip_site, self.scene.peg_body,
+            tau = osc.osc_torque(gains, model, d, self.scene.tip_site, self.scene.peg_body,
                                  target_pos, target_rot)
             return jnp.clip(tau, -self._torque_limit, self._torque_limit)
 
         def substep(d, _):
-            return osc.controlled_step(self.mjx_model, d, control), None
+            return osc.controlled_step(model, d, control), None
 
         new_data, _ = jax.lax.scan(substep, data, None, length=cfg.substeps)
         new_data = self._poses(new_data)  # poses of the new qpos for reward / render

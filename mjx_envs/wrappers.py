@@ -146,9 +146,11 @@ class SchemeEnv:
     def decisions_per_episode(self) -> int:
         return self.env.config.max_episode_steps // self.scheme.env_steps_per_decision
 
-    def reset(self, rng: jax.Array) -> SchemeState:
+    def reset(self, rng: jax.Array, dr_strength=None) -> SchemeState:
+        """A fresh episode; `dr_strength` (scalar in [0, 1], may be traced) samples the env's
+        domain randomisation at that strength (`PegInHole.reset`), None: none."""
         rng, key = jax.random.split(rng)
-        env_state = self.env.reset(key)
+        env_state = self.env.reset(key, dr_strength=dr_strength)
         stack = jnp.repeat(env_state.obs[None], self.scheme.frame_stack, axis=0)
         return SchemeState(env=env_state, obs=stack, reward=jnp.zeros(()), done=jnp.zeros((), bool),
                            first=jnp.ones((), bool), rng=rng, frames=jnp.zeros((), jnp.int32))
@@ -230,7 +232,11 @@ class SchemeEnv:
             state = self.step_stream(state, s, policy_fn(s, state.obs, state))
         return state
 
-    def auto_reset(self, state: SchemeState) -> SchemeState:
-        """Reset the env if its episode ended (delayed by one decision; see module doc)."""
-        fresh = self.reset(state.rng)
+    def auto_reset(self, state: SchemeState, dr_strength=None) -> SchemeState:
+        """Reset the env if its episode ended (delayed by one decision; see module doc).
+
+        The new episode draws its own domain randomisation at `dr_strength`; give
+        the strength iff the state's episode had one (the state keeps its structure).
+        """
+        fresh = self.reset(state.rng, dr_strength)
         return jax.tree_util.tree_map(lambda a, b: jnp.where(state.done, a, b), fresh, state)
