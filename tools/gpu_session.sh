@@ -2,7 +2,7 @@
 # One device call: scripted-policy success on all tasks (compile-bound, run in
 # parallel), then the timing benchmarks one at a time. Usage on the device:
 #   bash tools/gpu_session.sh [sections...]   (default: oracle learner train)
-# sections: oracle learner variants learnerprof quick control seedpick seedprof pair train seeds sweep
+# sections: oracle learner variants convs one learnerprof quick control seedpick seedprof pair train seeds sweep
 # (seedpick before pair or seeds: they run their seeds in the learner mode it found fastest;
 #  without it pair uses --seed_updates=auto, i.e. map on one GPU)
 set -u
@@ -58,6 +58,15 @@ for s in $sections; do
         --commit "${COMMIT:-unknown}" --root "$PWD/runs/device" --resume --timeout $((520 - SECONDS)) -- \
         "--task=${PAIR_TASK:-x_shape} --method=s2p_drqv2 --num_seeds=3 --eval_every=5000 --reach_orientation_scale=2 --seed_updates=${PAIR_SEED_UPDATES:-auto} --conv_impl=${PAIR_CONV_IMPL:-xla}" \
         "--task=${PAIR_TASK:-x_shape} --method=drqv2 --num_seeds=3 --eval_every=5000 --reach_orientation_scale=2 --seed_updates=${PAIR_SEED_UPDATES:-auto} --conv_impl=${PAIR_CONV_IMPL:-xla}" ;;
+    convs)  # issue 4: the first layer as a patch matmul (im2col_first) against cuDNN, f32 and bf16, 1 and 3 seeds (map)
+      echo "== conv impls"; timeout $((${CONVS_END:-300} - SECONDS)) python -m experiments.bench learner --agents s2p \
+        --conv_impl xla,im2col_first,im2col --conv_dtype float32,bfloat16 --no_flops --json "$out/conv_impls.json" 2>&1 | grep -v warp
+      timeout $((${CONVS_END:-300} + 120 - SECONDS)) python -m experiments.bench learner --agents s2p --num_seeds 3 \
+        --seed_updates map --conv_impl xla,im2col_first --no_flops --json "$out/conv_impls_3seeds.json" 2>&1 | grep -v warp ;;
+    one)  # issue 6: one complete 1-seed run per call (RUN_TASK, RUN_METHOD, RUN_SEED; k = 2 unless RUN_ARGS says otherwise)
+      echo "== one run"; python tools/gpu_runs.py --out "$out" --tag "one_${RUN_TASK:-x_shape}_${RUN_METHOD:-s2p_drqv2}_s${RUN_SEED:-0}" \
+        --commit "${COMMIT:-unknown}" --root "$PWD/runs/device" --resume --timeout $((${ONE_END:-560} - SECONDS)) --grace 25 -- \
+        "--task=${RUN_TASK:-x_shape} --method=${RUN_METHOD:-s2p_drqv2} --seed=${RUN_SEED:-0} --eval_every=5000 ${RUN_ARGS:---reach_orientation_scale=2}" ;;
     learnerprof)
       echo "== learner + profile"; timeout 240 python -m experiments.bench learner --agents s2p,drqv2 \
         --conv_dtype float32,bfloat16 --profile /tmp/prof 2>&1 | grep -v warp
