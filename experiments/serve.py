@@ -300,7 +300,8 @@ def untrained_policy(method: str = "s2p_drqv2", task: str = "square", preset: st
     scheme_env = wrappers.SchemeEnv(types.SimpleNamespace(config=env_config), scheme)  # commands only
     info = {"task": task, "force_penalty": force_penalty, "run_dir": None, "seed": seed,
             "checkpoint": None, "untrained": True}
-    state = jax.jit(module.init, static_argnums=1)(jax.random.PRNGKey(seed), spec)
+    # eager, not jitted: jax.jit(critic init) at the paper's widths hung on a 2-core CPU (jax 0.10.2)
+    state = module.init(jax.random.PRNGKey(seed), spec)
     return Policy(method, module, state, scheme_env, env_config, info, max_batch=max_batch)
 
 
