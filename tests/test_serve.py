@@ -177,7 +177,7 @@ def test_command_mapping_matches_the_scheme(served):
      "unknown stream 'policy'; allowed: location, insertion"),
     (npy(np.zeros(OBS, np.uint8)), "", 400, "no stream given (?stream=NAME); allowed: location, insertion"),
     (b"not an array", "stream=location", 400, "body is not a .npy array"),
-])
+], ids=["dtype", "shape", "stack", "batch", "stream", "no_stream", "not_npy"])
 def test_bad_requests_are_400_with_one_line(served, body, query, code, message):
     status, out = post(served["url"], body, query)
     assert status == code and message in out["error"] and "\n" not in out["error"], out
