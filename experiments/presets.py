@@ -16,7 +16,12 @@ DEFAULT = dict(frames=60_000, num_envs=64, num_seeds=1, utd=2, batch_size=256, i
                checkpoint_every=10_000, log_every=2_560, warmup_frames=4_000,
                num_expl_frames=4_000, max_episode_steps=200, channels=(32, 64, 128, 256),
                feature_dim=64, hidden_dims=(1024, 1024), conv_impl="xla", videos=4,
-               seed_updates="auto")   # experiments.run.resolve_seed_updates
+               seed_updates="auto",   # experiments.run.resolve_seed_updates
+               # Curriculum domain randomisation (docs/env.md): off unless asked for (preset
+               # sim2real). When on, the strength ramps 0 -> 1 over the first half of the
+               # paper's 60k frames (the paper gives no schedule; our reading).
+               domain_randomization=False, dr_start_frames=0, dr_ramp_frames=30_000,
+               eval_domain_randomization=False)
 
 PRESETS: dict[str, dict] = {
     # The paper's full config (SPEC.md s5), one seed.
@@ -26,7 +31,8 @@ PRESETS: dict[str, dict] = {
     "smoke": dict(frames=4_000, num_envs=2, utd=2, batch_size=16, image_size=24, eval_every=1_000,
                   eval_episodes=4, checkpoint_every=2_000, log_every=200, warmup_frames=400,
                   num_expl_frames=400, max_episode_steps=40, channels=(8, 16), feature_dim=16,
-                  hidden_dims=(32,), conv_impl="im2col", videos=3),
+                  hidden_dims=(32,), conv_impl="im2col", videos=3,
+                  dr_ramp_frames=2_000),   # with --domain_randomization: full strength at half the budget
     # The paper's config plus the yaw-shaping deviation that made trapezoid and
     # X-shape learn in our runs (docs/learning.md); not the paper's reward.
     "shaped": dict(reach_orientation_scale=2.0),
@@ -39,6 +45,11 @@ PRESETS: dict[str, dict] = {
     # Fig. rr_sac: S2P on SAC (S2P-SAC) on force-penalised X / V, against MAPLE (the text
     # compares them on X); its MAPLE runs have the config of fig_force's.
     "ablation_sac": dict(num_seeds=5, force_penalty=True),
+    # The paper's sim2real recipe ("Real-world Experiments"): S2P-SVEA (scheme s2p_sim2real)
+    # with curriculum domain randomisation of light, appearance, camera pose and dynamics,
+    # evaluated in the default scene. The frozen encoder and actor at transfer are the
+    # deployment side, outside this code base.
+    "sim2real": dict(method="svea", domain_randomization=True),
 }
 
 # (tasks, methods) each figure covers.
@@ -47,6 +58,8 @@ GRIDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "fig_force": (("x_shape", "v_shape"), ("s2p_drqv2", "drqv2", "maple")),
     "ablation_ar": (("x_shape", "v_shape"), ("s2p_drqv2",)),
     "ablation_sac": (("x_shape", "v_shape"), ("s2p_sac", "maple")),
+    # Tab. test_result: the five tasks transferred to the real robot.
+    "sim2real": (("square", "triangle", "x_shape", "v_shape", "trapezoid"), ("svea",)),
 }
 
 

@@ -89,6 +89,10 @@ class RunConfig:
     conv_dtype: str = "float32"
     augment_at_gather: bool = True
     seed_updates: str = "vmap"
+    domain_randomization: bool = False
+    dr_start_frames: int = 0
+    dr_ramp_frames: int = 30_000
+    eval_domain_randomization: bool = False
     videos: int = 4
     logdir: str = ""
 
@@ -135,8 +139,18 @@ FLAGS: dict[str, tuple[Any, str]] = {
                      "convs become grouped convs), map (one seed after another, dense convs; same results) "
                      "or auto: map with xla convs on one device (vmap's grouped convs were 14-18x slower on "
                      "an H100), else vmap"),
+    "domain_randomization": (bool, "curriculum domain randomisation of light, appearance, camera pose and "
+                             "dynamics in the training resets (mjx_envs/randomize.py, docs/env.md); the "
+                             "paper's sim2real recipe is --method=svea with it (preset sim2real)"),
+    "dr_start_frames": (int, "frames before the randomisation starts to grow from 0 (strength 0: the default "
+                        "look and dynamics)"),
+    "dr_ramp_frames": (int, "frames over which the strength ramps linearly from 0 to 1 (full ranges) after "
+                       "--dr_start_frames; 0: full strength at once"),
+    "eval_domain_randomization": (bool, "evaluate under full-strength randomisation instead of the default "
+                                  "scene (clean eval)"),
     "videos": (int, "eval points that write a wrist-camera GIF"),
 }
+DR_CURRICULUM_FLAGS = ("dr_start_frames", "dr_ramp_frames")
 
 
 def _bool(v: str) -> bool:
@@ -202,6 +216,11 @@ def resolve(argv) -> tuple[RunConfig, argparse.Namespace]:
     logdir = args.logdir or os.path.join("runs", f"{preset}_{cfg.task}_{cfg.method}_s{cfg.seed}")
     cfg = dataclasses.replace(cfg, logdir=logdir)
     _validate(cfg)
+    if not cfg.domain_randomization:
+        for k in DR_CURRICULUM_FLAGS:
+            if k in explicit:
+                raise validate.UsageError(f"--{k}={explicit[k]!r} sets the randomisation curriculum; it needs "
+                                          f"--domain_randomization=true (now false)")
     if os.path.isdir(logdir) and os.listdir(logdir):
         raise validate.UsageError(f"--logdir={logdir} exists and is not empty; pass --resume to continue "
                                   f"it or choose another --logdir")
@@ -248,7 +267,7 @@ def _validate(cfg: RunConfig) -> None:
     for name in ("frames", "num_seeds", "utd", "batch_size", "eval_every", "eval_episodes",
                  "checkpoint_every", "log_every", "max_episode_steps", "feature_dim"):
         validate.positive_int(name, getattr(cfg, name))
-    for name in ("warmup_frames", "num_expl_frames", "videos"):
+    for name in ("warmup_frames", "num_expl_frames", "videos", "dr_start_frames", "dr_ramp_frames"):
         validate.nonnegative_int(name, getattr(cfg, name))
     validate.num_envs(cfg.num_envs, 1 if ndev == 1 or cfg.num_seeds % ndev == 0 else ndev)
     validate.nonnegative_float("reach_orientation_scale", cfg.reach_orientation_scale)
@@ -259,6 +278,9 @@ def _validate(cfg: RunConfig) -> None:
                                   f"with {ndev} devices use vmap (seeds are sharded across them)")
     validate.choice("conv_dtype", cfg.conv_dtype, ("float32", "bfloat16"))
     validate.int_range("image_size", cfg.image_size, 8, 512)
+    for name in ("domain_randomization", "eval_domain_randomization"):
+        if not isinstance(getattr(cfg, name), bool):
+            raise validate.UsageError(f"--{name}={getattr(cfg, name)!r}; allowed: true, false")
     if cfg.action_repeat is not None:
         validate.positive_int("action_repeat", cfg.action_repeat)
     scheme = _scheme(cfg)
@@ -345,18 +367,27 @@ def build(cfg: RunConfig) -> Built:
         task=cfg.task, observation="pixels", image_size=cfg.image_size,
         max_episode_steps=cfg.max_episode_steps,
         reward=env_lib.RewardConfig(force_penalty=cfg.force_penalty,
-                                    reach_orientation_scale=cfg.reach_orientation_scale)))
+                                    reach_orientation_scale=cfg.reach_orientation_scale),
+        domain_randomization=domain_randomization(cfg)))
     senv = wrappers.SchemeEnv(env, scheme)
+    reset, auto_reset, eval_reset = senv.reset, senv.auto_reset, None
+    if cfg.domain_randomization:      # training resets at the curriculum's strength
+        reset = lambda rng, frames: senv.reset(rng, dr_strength(cfg, frames))               # noqa: E731
+        auto_reset = lambda st, frames: senv.auto_reset(st, dr_strength(cfg, frames))     # noqa: E731
+        eval_reset = senv.reset       # clean eval: the default scene, no "dr_*" state
+    if cfg.eval_domain_randomization:
+        eval_reset = lambda rng: senv.reset(rng, 1.0)                                     # noqa: E731
     fns = train.EnvFns(
-        reset=senv.reset, step_stream=lambda st, stream, action: senv.step_stream(st, stream, action),
-        auto_reset=senv.auto_reset, success=lambda st: st.env.metrics["success"],
+        reset=reset, step_stream=lambda st, stream, action: senv.step_stream(st, stream, action),
+        auto_reset=auto_reset, success=lambda st: st.env.metrics["success"],
         action_dims=scheme.action_dims, obs_shape=(scheme.frame_stack, cfg.image_size, cfg.image_size, 3),
         frames_per_decision=scheme.env_steps_per_decision,
         decisions_per_episode=senv.decisions_per_episode,
         step_any=senv.step_any if senv.uniform else None,
         diagnostics=lambda st: {"stage": st.env.metrics["stage"].astype(jnp.float32),
                                 "tip_to_hole_mm": 1e3 * st.env.metrics["ds1"],
-                                "orientation_err_deg": jnp.degrees(st.env.metrics["orientation_error"])})
+                                "orientation_err_deg": jnp.degrees(st.env.metrics["orientation_error"])},
+        reset_takes_frames=cfg.domain_randomization, eval_reset=eval_reset)
     spec = _spec(cfg, scheme)
     fpd = scheme.env_steps_per_decision
     tcfg = train.TrainConfig(num_envs=cfg.num_envs, num_seeds=cfg.num_seeds,
@@ -377,6 +408,20 @@ def build(cfg: RunConfig) -> Built:
                   tcfg.chunk_iters * cfg.num_envs * fpd)
     _BUILT[key] = built
     return built
+
+
+def domain_randomization(cfg: RunConfig):
+    """The env's randomisation ranges: the defaults of mjx_envs.randomize if any DR flag is on, else None."""
+    if not (cfg.domain_randomization or cfg.eval_domain_randomization):
+        return None
+    from mjx_envs import randomize
+    return randomize.DomainRandomization()
+
+
+def dr_strength(cfg: RunConfig, frames):
+    """The curriculum's strength at `frames` nominal training frames (jittable; numpy in, jax out)."""
+    from mjx_envs import randomize
+    return randomize.curriculum_strength(frames, cfg.dr_start_frames, cfg.dr_ramp_frames)
 
 
 def precompile(b: Built, cfg: RunConfig) -> None:
@@ -522,6 +567,9 @@ def main(argv=None) -> str:
                             "devices": [str(d) for d in jax.devices()],
                             "preset_source": "explicit" if args.preset else f"auto ({jax.default_backend()})"},
                 "agent": dataclasses.asdict(b.spec.config)}
+    dr = domain_randomization(cfg)
+    if dr is not None:
+        resolved["domain_randomization"] = dataclasses.asdict(dr)
     tb = _tb_writer(os.path.join(run_dir, "tb"))
     resolved["derived"]["tensorboard"] = "tb/" if tb is not None else "unavailable (no tensorboardX/torch)"
     if not args.resume:
@@ -591,6 +639,8 @@ def main(argv=None) -> str:
                         "eval_return": _scalar(ev["eval_return"][i]) if ev else None,
                         **{k: _scalar(v[i]) for k, v in (ev or {}).items()
                            if k not in ("eval_success", "eval_return")},
+                        **({"dr_strength": round(float(dr_strength(cfg, frames)), 6)}
+                           if cfg.domain_randomization else {}),
                         "fps": round(fps, 2), "chunk_seconds": round(dt, 3),
                         "wall_seconds": round(time.time() - t_start, 1)}
                 updated = bool(m["updates"][i])      # learner metrics are None before the first update

@@ -58,6 +58,14 @@ class EnvFns:
     # final state (mean over eval envs, as eval_<name>); a "stage" entry also
     # gives eval_max_stage, the highest stage an episode reached.
     diagnostics: Callable | None = None
+    # Resets that follow training progress (a curriculum, e.g. of domain randomisation):
+    # True calls reset(rng, frames) and auto_reset(state, frames) with the nominal
+    # training frames so far (int32 scalar, the same for every env and seed: 0 at init,
+    # iteration * num_envs * frames_per_decision after a vector step).
+    reset_takes_frames: bool = False
+    # Optional rng -> state: how evaluation envs start (e.g. without, or at full, domain
+    # randomisation). None: `reset` (at frames 0 if reset_takes_frames).
+    eval_reset: Callable | None = None
 
 
 SEED_UPDATES = ("vmap", "map")
@@ -134,8 +142,16 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
     n_warm = warmup_iters(env, spec, config)
     if config.seed_updates not in SEED_UPDATES:
         raise ValueError(f"seed_updates {config.seed_updates!r}: use one of {', '.join(SEED_UPDATES)}")
-    v_reset = jax.vmap(env.reset)
-    v_auto_reset = jax.vmap(env.auto_reset)
+    if env.reset_takes_frames:
+        v_reset = jax.vmap(env.reset, in_axes=(0, None))
+        v_auto_reset = jax.vmap(env.auto_reset, in_axes=(0, None))
+    else:
+        v_reset = lambda keys, frames: jax.vmap(env.reset)(keys)               # noqa: E731
+        v_auto_reset = lambda states, frames: jax.vmap(env.auto_reset)(states)  # noqa: E731
+    if env.eval_reset is not None:
+        v_eval_reset = jax.vmap(env.eval_reset)
+    else:
+        v_eval_reset = lambda keys: v_reset(keys, jnp.zeros((), jnp.int32))   # noqa: E731
     v_success = jax.vmap(env.success)
     a_max = max(env.action_dims)
 
@@ -175,7 +191,7 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
     def init_seed(key) -> SeedState:
         k_agent, k_env, k_run = jax.random.split(key, 3)
         agent_state = agent.init(k_agent, spec)
-        env_state = v_reset(jax.random.split(k_env, n))
+        env_state = v_reset(jax.random.split(k_env, n), jnp.zeros((), jnp.int32))
         rb = replay_lib.init(spec.replay_config(n, config.capacity_per_env))
         return SeedState(agent=agent_state, replay=rb, env=env_state, rng=k_run,
                          frames=jnp.zeros((), jnp.int32), ep_return=jnp.zeros((n,), jnp.float32))
@@ -227,15 +243,18 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
             agents, m = jax.vmap(update_seed)(*xs)
         return seeds.replace(agent=agents), m
 
-    def reset_last(seeds, last):
-        return jax.vmap(lambda s, l: s.replace(env=_where(l, v_auto_reset(s.env), s.env)))(seeds, last)
+    def reset_last(seeds, last, frames):
+        return jax.vmap(lambda s, l: s.replace(env=_where(l, v_auto_reset(s.env, frames), s.env)))(seeds, last)
 
     def iteration(ts: TrainState, _):
         seeds, k_upd, stats, last = jax.vmap(collect)(ts.seeds)
+        it = ts.iteration + 1
         # Resets (IK + forward + render) only on vector steps where some episode
         # ended; outside the seed vmap so the predicate stays unbatched.
-        seeds = jax.lax.cond(jnp.any(last), reset_last, lambda x, _: x, seeds, last)
-        it = ts.iteration + 1
+        # (The nominal frames, for curricula; a branch that ignores them does not capture them.)
+        frames = it * (n * env.frames_per_decision)
+        seeds = jax.lax.cond(jnp.any(last), lambda x, l: reset_last(x, l, frames), lambda x, _: x,
+                             seeds, last)
         m_shape = jax.eval_shape(lambda x, k: update_seeds(x, k)[1], seeds, k_upd)
         zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), m_shape)
         seeds, m = jax.lax.cond(it >= n_warm, lambda x: update_seeds(x, k_upd),
@@ -271,7 +290,7 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
 
     def eval_seed(agent_state, key):
         """Deterministic policy, one full episode per eval env; video of env 0."""
-        e = v_reset(jax.random.split(key, config.eval_episodes))
+        e = v_eval_reset(jax.random.split(key, config.eval_episodes))
         z = jnp.zeros((config.eval_episodes,))
         diag = jax.vmap(env.diagnostics) if env.diagnostics is not None else (lambda _: {})
         stage = lambda e: diag(e).get("stage", z)
