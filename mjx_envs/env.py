@@ -149,6 +149,9 @@ class PegInHole:
         safe = mujoco.MjData(self.mj_model)
         safe.qpos[:] = NOMINAL_QPOS
         mujoco.mj_forward(self.mj_model, safe)
+        mass = np.zeros((self.mj_model.nv, self.mj_model.nv))
+        mujoco.mj_fullM(self.mj_model, safe, mass)
+        self.joint_inertia = np.diag(mass).copy()   # at the nominal pose; the damping DR's scale
         self._safe = jax.device_get(mjx.put_data(self.mj_model, safe))
 
     def _safe_data(self) -> mjx.Data:
@@ -192,7 +195,8 @@ class PegInHole:
         k_render, k_dyn = jax.random.split(key)
         params = (None if self.render_tables is None
                   else randomize.sample_render_params(k_render, self.render_tables, dr, strength))
-        return params, randomize.sample_dynamics(k_dyn, self.mjx_model, self.config.osc, dr, strength)
+        return params, randomize.sample_dynamics(k_dyn, self.mjx_model, self.config.osc, self.joint_inertia,
+                                                 dr, strength)
 
     def physics(self, info: dict) -> tuple[mjx.Model, osc.OSCConfig, jax.Array | None]:
         """This env's model, OSC gains and command gain: the defaults (gain None) or its randomised ones."""

@@ -15,8 +15,7 @@ around its default, then pulled towards the default:
 which is sampling from the full range's bounds interpolated towards the
 default (Maniwhere's schedulers move the bounds the same way). Strength 0
 gives exactly the default look and dynamics, bit for bit (every perturbation
-is multiplied by 0.0 and added, or a factor 1.0 multiplied), strength 1 the
-full ranges. `curriculum_strength` ramps it linearly with the training frames.
+is multiplied by 0.0 and added), strength 1 the full ranges. `curriculum_strength` ramps it linearly with the training frames.
 
 Everything here is a pure, jittable function of one env (the caller vmaps);
 the samples live in `State.info` (render params in "render_params", model
@@ -27,12 +26,14 @@ at run time (contact pair friction, joint damping; not static-shape ones),
 plus per-env OSC stiffness and a gain on the commanded target offsets.
 
 Bit-identity at strength 0: the sampled look and dynamics equal the defaults
-bit for bit, so resets (pose, frame, reward) are identical. Stepping, a
-randomised env is a different XLA program (its model fields are per-env
-arrays, not compile-time constants); XLA may fuse and order that program's
-float arithmetic differently, and did here: each of friction, damping, Kp
-and command gain alone stepped bit-identically, all together moved qpos by
-a few ulp after 6 steps (rendered frames still identical).
+bit for bit (tested). An env run on them is not bit-identical to an env
+without randomisation, only equal to float rounding: the two are different
+XLA programs (per-env model fields are arrays, not compile-time constants),
+and XLA fuses and orders their float arithmetic differently, even in the
+reset's IK, which randomisation does not touch. Measured on CPU (square, 5
+envs, tests/test_randomize.py): reset qpos up to 1.8e-7 rad apart, after 6
+pressing and sliding steps 2.4e-7 rad and rewards 1.6e-6 apart; the 16-pixel
+frames were identical.
 """
 from __future__ import annotations
 
@@ -73,11 +74,16 @@ class DomainRandomization:
     Dynamics (per-env model fields, controller stiffness and command gain):
     - friction: factor on the sliding friction of every contact pair (peg vs
       hole walls, floor and table; finger guard vs walls), 0.3 by default, so
-      0.15-0.45: printed PLA on PLA or aluminium lies in about 0.2-0.45.
-    - joint_damping: viscous damping added per arm joint, uniform in [0, this]
-      N m s/rad (0 by default). Unmodelled joint friction of the real arm; the
-      OSC does not know it (it is not in M or qfrc_bias). For scale: the OSC's
-      nullspace damping Kqd M is ~10 N m s/rad on the big joints.
+      0.15-0.45: the real coefficient of printed plastic on plastic or
+      aluminium is not known, +-50% around the sim's value.
+    - joint_damping: viscous damping added per arm joint (0 by default), uniform
+      in [0, this x M_jj] N m s/rad, with M_jj the joint's diagonal of the mass
+      matrix at the nominal pose (3.0 ... 0.0022 kg m^2 from joint 1 to 7), so
+      1/s: every joint is slowed by the same fraction (2/s is a fifth of the
+      OSC's nullspace damping Kqd M, Kqd = 10/s; a flat N m s/rad range would
+      barely touch joint 1 and stall the yaw joint). Unmodelled joint friction
+      of the real arm, whose gearboxes grow with the joint's load; the OSC does
+      not know it (it is not in M or qfrc_bias).
     - osc_kp: factor on the OSC stiffness Kp, drawn separately for position and
       orientation (Kd = 2 sqrt(Kp) follows: still critically damped). The real
       arm runs KUKA's Cartesian impedance mode, not our OSC, so how hard the peg
@@ -98,7 +104,7 @@ class DomainRandomization:
     cam_rot_deg: float = 2.0
     fovy_deg: float = 2.0
     friction: tuple[float, float] = (0.5, 1.5)
-    joint_damping: float = 1.0
+    joint_damping: float = 2.0
     osc_kp: tuple[float, float] = (0.75, 1.25)
     action_gain: tuple[float, float] = (0.8, 1.2)
 
@@ -215,8 +221,12 @@ def default_dynamics(model, osc_config) -> Dynamics:
                     action_gain=jnp.ones((2,), jnp.float32))
 
 
-def sample_dynamics(key: jax.Array, model, osc_config, dr: DomainRandomization, strength) -> Dynamics:
+def sample_dynamics(key: jax.Array, model, osc_config, joint_inertia, dr: DomainRandomization,
+                    strength) -> Dynamics:
     """Per-env dynamics at `strength` (0: exactly `default_dynamics`).
+
+    `joint_inertia`: (nv,) diagonal of the mass matrix at the nominal pose (the
+    damping's scale, see `DomainRandomization.joint_damping`).
 
     One friction factor per env scales the sliding columns (tangent 1 and 2) of
     every contact pair: the peg and the fixture are one material pair; the spin
@@ -228,7 +238,8 @@ def sample_dynamics(key: jax.Array, model, osc_config, dr: DomainRandomization, 
     factor = _uniform(k[0], (), *dr.friction)
     column = jnp.asarray([1.0, 1.0, 0.0, 0.0, 0.0], jnp.float32)
     friction = d.pair_friction * (1.0 + column * (factor - 1.0))
-    damping = d.dof_damping + _uniform(k[1], d.dof_damping.shape, 0.0, dr.joint_damping)
+    damping = d.dof_damping + _uniform(k[1], d.dof_damping.shape, 0.0, 1.0) * (
+        dr.joint_damping * jnp.asarray(joint_inertia, jnp.float32))
     kp = d.osc_kp * _uniform(k[2], (2,), *dr.osc_kp)
     gain = _uniform(k[3], (2,), *dr.action_gain)
     return Dynamics(pair_friction=_toward(d.pair_friction, friction, s),
@@ -237,7 +248,7 @@ def sample_dynamics(key: jax.Array, model, osc_config, dr: DomainRandomization, 
                     action_gain=_toward(d.action_gain, gain, s))
 
 
-def ranges(tables: render.RenderTables | None, model, osc_config, dr: DomainRandomization,
+def ranges(tables: render.RenderTables | None, model, osc_config, joint_inertia, dr: DomainRandomization,
            strength: float = 1.0) -> dict:
     """(low, high) per randomised quantity at `strength` (numpy; for docs and tests).
 
@@ -268,7 +279,7 @@ def ranges(tables: render.RenderTables | None, model, osc_config, dr: DomainRand
     kp = np.array([osc_config.kp_pos, osc_config.kp_rot], np.float64)
     out.update(
         pair_friction=tw(fr, fr * (1 + col * (dr.friction[0] - 1)), fr * (1 + col * (dr.friction[1] - 1))),
-        dof_damping=(damp, damp + s * dr.joint_damping),
+        dof_damping=(damp, damp + s * dr.joint_damping * np.asarray(joint_inertia, np.float64)),
         osc_kp=tw(kp, kp * dr.osc_kp[0], kp * dr.osc_kp[1]),
         action_gain=tw(np.ones(2), np.full(2, dr.action_gain[0]), np.full(2, dr.action_gain[1])))
     return out
