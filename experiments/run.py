@@ -130,7 +130,7 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "max_episode_steps": (int, "env steps per episode"),
     "image_size": (int, "wrist-camera image side in pixels"),
     "feature_dim": (int, "actor/critic trunk width"),
-    "conv_impl": (str, "encoder conv: xla (GPU) or im2col (fast in lax.scan on CPU)"),
+    "conv_impl": (str, "encoder conv: xla (GPU), im2col (fast in lax.scan on CPU) or im2col_first (first layer as a patch matmul, xla after it; to be timed on GPU)"),
     "conv_dtype": (str, "encoder conv compute dtype: float32 (the paper) or bfloat16 (faster on GPU; "
                    "params, optimiser and heads stay float32)"),
     "augment_at_gather": (bool, "store replay frames edge-padded so the random shift is a crop in the "
@@ -233,12 +233,13 @@ def resolve_seed_updates(values: dict) -> dict:
     Measured on an H100 (docs/benchmarks.md): 5 seeds' S2P updates take 19.8 ms
     under lax.map and 273 ms under vmap, whose per-seed kernels make every conv
     a grouped conv; one seed under map is the plain program the learner bench
-    times. im2col convs are matmuls, which vmap batches well (the CPU default),
-    and several devices shard the vmapped seeds.
+    times (im2col_first keeps cuDNN convs after its first layer: map too). im2col
+    convs are matmuls, which vmap batches well (the CPU default), and several
+    devices shard the vmapped seeds.
     """
     if values.get("seed_updates") != "auto":
         return values
-    single = len(jax.devices()) == 1 and values.get("conv_impl", "xla") == "xla"
+    single = len(jax.devices()) == 1 and values.get("conv_impl", "xla") in ("xla", "im2col_first")
     return {**values, "seed_updates": "map" if single else "vmap"}
 
 

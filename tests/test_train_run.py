@@ -199,6 +199,7 @@ def test_seed_updates_auto_picks_map_for_cudnn_convs_on_one_device(tmp_path):
     convs measured ~14x slower per seed on an H100), vmap for im2col; an explicit choice stays."""
     assert run.resolve_seed_updates({"seed_updates": "auto", "conv_impl": "xla"})["seed_updates"] == "map"
     assert run.resolve_seed_updates({"seed_updates": "auto", "conv_impl": "im2col"})["seed_updates"] == "vmap"
+    assert run.resolve_seed_updates({"seed_updates": "auto", "conv_impl": "im2col_first"})["seed_updates"] == "map"
     assert run.resolve_seed_updates({"seed_updates": "vmap", "conv_impl": "xla"})["seed_updates"] == "vmap"
     cfg, _ = run.resolve(["--preset=default", "--num_seeds=3", f"--logdir={tmp_path}/a"])
     assert cfg.seed_updates == "map"
