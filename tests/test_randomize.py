@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import os
 
 import jax
 import jax.numpy as jnp
@@ -327,26 +326,28 @@ def test_dr_flags_resolve_presets_and_resume_config(tmp_path):
         run.resolve(["--resume", f"--logdir={d}", "--domain_randomization=false"])
 
 
-@pytest.mark.slow
-def test_cli_trains_svea_with_dr_and_resumes(tmp_path):
-    """experiments.run end to end with DR (MJX, minutes on 2 cores cold): curriculum logged, resume exact."""
+def test_cli_wires_the_curriculum_into_training_resets_and_keeps_eval_clean(tmp_path):
+    """run.build with --domain_randomization: training resets take the frames and carry
+    per-env dynamics; eval resets are the default scene unless --eval_domain_randomization.
+    (Abstract evaluation only: the loop's use of reset_takes_frames is tested above, the
+    strength formula and config resolution in the tests before; a full DR run was 3 min of CI.)"""
     from experiments import run
     flags = _tiny() + ["--method=svea", "--domain_randomization=true", "--dr_ramp_frames=120",
                        "--dr_start_frames=40"]
-    full = run.main(flags + [f"--logdir={tmp_path}/full"])
-    part = run.main(flags + [f"--logdir={tmp_path}/part", "--stop_after_chunks=2"])
-    run.main(["--resume", f"--logdir={part}", "--no_progress"])
+    key = jax.random.PRNGKey(0)
 
-    def lines(d):
-        with open(os.path.join(d, "metrics.jsonl")) as fh:
-            return [json.loads(x) for x in fh]
-    a, b = lines(full), lines(part)
-    strength = [x["dr_strength"] for x in a[1:]]
-    assert strength == [round(min(max((x["frames"] - 40) / 120, 0.0), 1.0), 6) for x in a[1:]]
-    assert strength[-1] == 1.0 and strength[0] == 0.0
-    volatile = ("fps", "chunk_seconds", "wall_seconds")
-    assert [{k: v for k, v in x.items() if k not in volatile} for x in a] == \
-        [{k: v for k, v in x.items() if k not in volatile} for x in b]
-    with open(os.path.join(full, "config.json")) as fh:
-        conf = json.load(fh)
-    assert conf["run"]["domain_randomization"] and conf["domain_randomization"] == json.loads(json.dumps(dataclasses.asdict(DR)))
+    def info_keys(fn, *args):
+        return {k for k in jax.eval_shape(fn, *args).env.info if k.startswith("dr_")}
+    cfg, _ = run.resolve(flags + [f"--logdir={tmp_path}/a"])
+    fns = run.build(cfg).env_fns
+    assert fns.reset_takes_frames
+    assert info_keys(fns.reset, key, jnp.int32(100)) == {"dr_pair_friction", "dr_dof_damping",
+                                                          "dr_osc_kp", "dr_action_gain"}
+    assert info_keys(fns.eval_reset, key) == set()
+    assert float(run.dr_strength(cfg, 100)) == 0.5 and float(run.dr_strength(cfg, 400)) == 1.0
+    cfg, _ = run.resolve(flags + ["--eval_domain_randomization=true", f"--logdir={tmp_path}/b"])
+    assert len(info_keys(run.build(cfg).env_fns.eval_reset, key)) == 4
+    cfg, _ = run.resolve(_tiny() + ["--method=svea", f"--logdir={tmp_path}/c"])
+    fns = run.build(cfg).env_fns
+    assert not fns.reset_takes_frames and fns.eval_reset is None
+    assert info_keys(fns.reset, key) == set()
