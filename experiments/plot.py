@@ -68,6 +68,15 @@ def aggregate(curves: dict):
     return grid, ys.mean(0), ys.std(0), len(curves)
 
 
+def legend_label(label: str, seeds: dict) -> str:
+    """`label (n=k)` for the figure's one legend; where panels pool different numbers of
+    seeds for the method, each panel's count: `label (n: trapezoid 1, x-shape 2)`."""
+    counts = {task: n[label] for task, n in seeds.items() if label in n}
+    if len(set(counts.values())) == 1:
+        return f"{label} (n={next(iter(counts.values()))})"
+    return f"{label} (n: " + ", ".join(f"{t.replace('_', '-')} {k}" for t, k in counts.items()) + ")"
+
+
 def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_success") -> str:
     import matplotlib
     matplotlib.use("Agg")
@@ -115,9 +124,11 @@ def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_succe
     legend = {}                                        # every method of every panel, once
     for ax in axes.flat:
         for h, lab in zip(*ax.get_legend_handles_labels()):
-            legend.setdefault(lab.rsplit(" (n=", 1)[0], (h, lab))
-    handles, labels = [h for h, _ in legend.values()], [lab for _, lab in legend.values()]
-    ncol = max(1, min(len(labels), cols))
+            legend.setdefault(lab.rsplit(" (n=", 1)[0], h)
+    seeds = {task: {label: len(c) for label, c in groups[task].items() if c} for task in tasks}
+    handles, labels = list(legend.values()), [legend_label(lab, seeds) for lab in legend]
+    per_row = int(14 * fig.get_figwidth()) // (max(map(len, labels)) + 6)   # ~14 small chars per inch
+    ncol = max(1, min(len(labels), cols, per_row))
     fig.legend(handles, labels, loc="lower center", ncol=ncol, frameon=False, fontsize="small")
     legend_rows = math.ceil(len(labels) / ncol)
     if title:

@@ -225,6 +225,9 @@ def test_plot_pools_seeds_per_task_and_method(tmp_path):
     # a deviation option is named in the label (and never pooled with the paper's config)
     shaped = {"task": "square", "method": "drqv2", "reach_orientation_scale": 2.0}
     assert plot.method_label(shaped) == "DrQ-v2, orient. shaping k=2" and plot.deviates(shaped)
+    assert plot.legend_label("S2P", {"trapezoid": {"S2P": 3}, "x_shape": {"S2P": 3, "DrQ": 1}}) == "S2P (n=3)"
+    assert plot.legend_label("S2P", {"trapezoid": {"S2P": 1}, "x_shape": {"S2P": 2}}) == \
+        "S2P (n: trapezoid 1, x-shape 2)"
     assert plot.method_label({"method": "drqv2"}) == "DrQ-v2" and not plot.deviates({"method": "drqv2"})
 
 
