@@ -176,8 +176,8 @@ def test_strength_zero_env_equals_no_randomisation():
     env = _env()
     keys = jax.random.split(jax.random.PRNGKey(5), BATCH)
     plain = jax.jit(jax.vmap(env.reset))(keys)
-    zero = jax.jit(jax.vmap(lambda k: env.reset(k, dr_strength=0.0)))(keys)
-    full = jax.jit(jax.vmap(lambda k: env.reset(k, dr_strength=1.0)))(keys)
+    dr_reset = jax.jit(jax.vmap(lambda k, s: env.reset(k, dr_strength=s), in_axes=(0, None)))
+    zero, full = dr_reset(keys, jnp.float32(0.0)), dr_reset(keys, jnp.float32(1.0))   # one compile
     assert not any(k.startswith("dr_") for k in plain.info)               # off: no new info keys
     assert set(randomize.Dynamics.INFO_KEYS) <= set(zero.info)
     assert _leaves_equal(plain.info["render_params"], zero.info["render_params"])
