@@ -180,23 +180,11 @@ def _filled_replay(spec, num_envs=2, cap=16, n=14):
 @pytest.mark.parametrize("make", [lambda: s2p_drqv2.make_spec(OBS, config=CFG),
                                   lambda: drqv2.make_spec(OBS, 4, config=CFG)])
 def test_vmapped_two_seed_update_equals_single(make):
+    from test_train import vmapped_seeds_match_single
     spec = make()
-    keys = jax.random.split(jax.random.key(0), 2)
-    states = jax.vmap(lambda k: common.init(k, spec))(keys)
-    rb = _filled_replay(spec)
-    rngs = jax.random.split(jax.random.key(5), 2)
-    um = jax.jit(common.update_many, static_argnums=4)
-    vm = jax.jit(jax.vmap(common.update_many, in_axes=(0, None, 0, None, None)), static_argnums=4)
-    out_v, met_v = vm(states, rb, rngs, 100, 2)
-    for i in range(2):
-        single = common.init(keys[i], spec)
-        out_s, met_s = um(single, rb, rngs[i], 100, 2)
-        jax.tree.map(lambda a, b: np.testing.assert_allclose(a[i], b, rtol=2e-5, atol=2e-6),
-                     out_v.params, out_s.params)
-        jax.tree.map(lambda a, b: np.testing.assert_allclose(a[i], b, rtol=2e-5, atol=2e-6),
-                     met_v, met_s)
-    # the update moved the params, the target moved by tau
-    p0 = common.init(keys[0], spec)
+    out_v, _ = vmapped_seeds_match_single(common, spec, _filled_replay(spec), step=100)
+    # the update moved the params
+    p0 = common.init(jax.random.split(jax.random.key(0), 2)[0], spec)
     assert not np.allclose(out_v.params["encoder"]["conv_0"]["kernel"][0],
                            p0.params["encoder"]["conv_0"]["kernel"])
 

@@ -126,18 +126,9 @@ def test_temperature_follows_the_entropy_target():
 
 
 def test_vmapped_two_seed_update_equals_single():
+    from test_train import vmapped_seeds_match_single
     spec = s2p_sac.make_spec(OBS, config=CFG)
-    keys = jax.random.split(jax.random.key(0), 2)
-    states = jax.vmap(lambda k: s2p_sac.init(k, spec))(keys)
-    rb = _filled_replay(spec)
-    rngs = jax.random.split(jax.random.key(5), 2)
-    vm = jax.jit(jax.vmap(s2p_sac.update_many, in_axes=(0, None, 0, None, None)), static_argnums=4)
-    out_v, met_v = vm(states, rb, rngs, 10_000, 2)
-    for i in range(2):
-        out_s, met_s = jax.jit(s2p_sac.update_many, static_argnums=4)(
-            s2p_sac.init(keys[i], spec), rb, rngs[i], 10_000, 2)
-        jax.tree.map(lambda a, b: np.testing.assert_allclose(a[i], b, rtol=2e-5, atol=2e-6),
-                     (out_v.params, met_v), (out_s.params, met_s))
+    vmapped_seeds_match_single(s2p_sac, spec, _filled_replay(spec))
 
 
 def test_act_samples_while_exploring_and_is_tanh_mean_in_eval():

@@ -7,7 +7,6 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from test_learner_agent import OBS, _batch, _filled_replay, np_actor, np_encoder, np_noisy, np_q
 from s2p_jax import augment
@@ -123,18 +122,10 @@ def test_beta_zero_is_exactly_s2p_drqv2():
 
 
 def test_vmapped_two_seed_update_equals_single():
+    from test_train import vmapped_seeds_match_single
     spec = svea.make_spec(OBS, config=CFG)
-    keys = jax.random.split(jax.random.key(0), 2)
-    states = jax.vmap(lambda k: svea.init(k, spec))(keys)
-    rb = _filled_replay(spec)
-    rngs = jax.random.split(jax.random.key(5), 2)
-    vm = jax.jit(jax.vmap(svea.update_many, in_axes=(0, None, 0, None, None)), static_argnums=4)
-    out_v, met_v = vm(states, rb, rngs, 10_000, 2)
+    _, met_v = vmapped_seeds_match_single(svea, spec, _filled_replay(spec))
     assert {"critic_loss_weak", "critic_loss_strong"} <= set(met_v)
-    for i in range(2):
-        out_s, met_s = jax.jit(svea.update_many, static_argnums=4)(svea.init(keys[i], spec), rb, rngs[i], 10_000, 2)
-        jax.tree.map(lambda a, b: np.testing.assert_allclose(a[i], b, rtol=2e-5, atol=2e-6),
-                     (out_v.params, met_v), (out_s.params, met_s))
 
 
 def test_train_loop_runs_svea_without_host_transfers():

@@ -77,6 +77,23 @@ TINY_AGENT = dict(batch_size=8, channels=(8, 8), feature_dim=8, hidden_dims=(16,
                   num_expl_frames=40, aug_pad=1)
 
 
+def vmapped_seeds_match_single(agent, spec, replay, step=10_000, num_updates=2):
+    """The agents' shared check: update_many vmapped over two seeds' states (one replay)
+    equals each seed's own update_many, params and metrics. Returns the vmapped
+    (state, metrics) for agent-specific checks."""
+    keys = jax.random.split(jax.random.key(0), 2)
+    states = jax.jit(jax.vmap(lambda k: agent.init(k, spec)))(keys)
+    rngs = jax.random.split(jax.random.key(5), 2)
+    vm = jax.jit(jax.vmap(agent.update_many, in_axes=(0, None, 0, None, None)), static_argnums=4)
+    out_v, met_v = vm(states, replay, rngs, step, num_updates)
+    um = jax.jit(agent.update_many, static_argnums=4)
+    for i in range(2):
+        out_s, met_s = um(agent.init(keys[i], spec), replay, rngs[i], step, num_updates)
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a[i], b, rtol=2e-5, atol=2e-6),
+                     (out_v.params, met_v), (out_s.params, met_s))
+    return out_v, met_v
+
+
 def guarded_chunk(env, agent, spec, tcfg=TCFG):
     """The compiled loop of `agent` on `env`: two chunks (compiles, then past the warm-up),
     a third under jax.transfer_guard("disallow"). Returns (state, the third chunk's metrics
