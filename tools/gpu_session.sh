@@ -58,11 +58,14 @@ for s in $sections; do
         --commit "${COMMIT:-unknown}" --root "$PWD/runs/device" --resume --timeout $((520 - SECONDS)) -- \
         "--task=${PAIR_TASK:-x_shape} --method=s2p_drqv2 --num_seeds=3 --eval_every=5000 --reach_orientation_scale=2 --seed_updates=${PAIR_SEED_UPDATES:-auto} --conv_impl=${PAIR_CONV_IMPL:-xla}" \
         "--task=${PAIR_TASK:-x_shape} --method=drqv2 --num_seeds=3 --eval_every=5000 --reach_orientation_scale=2 --seed_updates=${PAIR_SEED_UPDATES:-auto} --conv_impl=${PAIR_CONV_IMPL:-xla}" ;;
-    convs)  # issue 4: the first layer as a patch matmul (im2col_first) against cuDNN, f32 and bf16, 1 and 3 seeds (map)
+    convs)  # issue 4: the first layer as a patch matmul (im2col_first) against cuDNN, f32 and bf16, 1 and 3 seeds (map); issue 5: im2col vmapped at 1/3/5 seeds
       echo "== conv impls"; timeout $((${CONVS_END:-300} - SECONDS)) python -m experiments.bench learner --agents s2p \
         --conv_impl xla,im2col_first,im2col --conv_dtype float32,bfloat16 --no_flops --json "$out/conv_impls.json" 2>&1 | grep -v warp
-      timeout $((${CONVS_END:-300} + 120 - SECONDS)) python -m experiments.bench learner --agents s2p --num_seeds 3 \
-        --seed_updates map --conv_impl xla,im2col_first --no_flops --json "$out/conv_impls_3seeds.json" 2>&1 | grep -v warp ;;
+      timeout $((${CONVS_END:-300} + 100 - SECONDS)) python -m experiments.bench learner --agents s2p --num_seeds 3 \
+        --seed_updates map --conv_impl xla,im2col_first --no_flops --json "$out/conv_impls_3seeds.json" 2>&1 | grep -v warp
+      echo "== im2col seeds vmapped (issue 5: matmuls batch over seeds, cuDNN convs group)"
+      timeout $((${CONVS_END:-300} + 220 - SECONDS)) python -m experiments.bench learner --agents s2p --num_seeds 1,3,5 \
+        --seed_updates vmap --conv_impl im2col --no_flops --json "$out/im2col_seeds.json" 2>&1 | grep -v warp ;;
     one)  # issue 6: one complete 1-seed run per call (RUN_TASK, RUN_METHOD, RUN_SEED; k = 2 unless RUN_ARGS says otherwise)
       echo "== one run"; python tools/gpu_runs.py --out "$out" --tag "one_${RUN_TASK:-x_shape}_${RUN_METHOD:-s2p_drqv2}_s${RUN_SEED:-0}" \
         --commit "${COMMIT:-unknown}" --root "$PWD/runs/device" --resume --timeout $((${ONE_END:-560} - SECONDS)) --grace 25 -- \
