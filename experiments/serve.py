@@ -260,15 +260,14 @@ def load_policy(run_dir: str, step: int | None = None, seed_index: int = 0,
         b = run.build(cfg)
         abstract = jax.eval_shape(b.init, train.seed_keys(cfg.seed, cfg.num_seeds))
         try:
-            state, meta = ckpt.restore(abstract, step)
+            agents, meta = ckpt.restore_part(abstract, lambda s: s.seeds.agent, step)
         except CheckpointError as e:
             others = [s for s in steps if s != step]
             hint = f"; other steps: {', '.join(map(str, others))} (--step)" if others else ""
             raise CheckpointError(f"{e}{hint}") from None
     finally:
         ckpt.close()
-    agent_state = jax.tree.map(lambda x: x[seed_index], state.seeds.agent)
-    del state
+    agent_state = jax.tree.map(lambda x: x[seed_index], agents)
     info = {"task": cfg.task, "force_penalty": cfg.force_penalty, "run_dir": run_dir,
             "seed": cfg.seed + seed_index,
             "checkpoint": {"step": int(step), "frames": meta.get("frames"), "steps": steps}}

@@ -62,6 +62,39 @@ class Checkpointer:
                                   f"({type(e).__name__}: {msg[:200]})") from None
         return state, dict(out["meta"])
 
+    def restore_part(self, abstract_state, part, step: int | None = None):
+        """(part(state), meta) of `step` (latest if None), reading only part's leaves.
+
+        `part` picks a subtree of the state, e.g. `lambda s: s.seeds.agent` for a
+        policy server: orbax's partial restore reads those arrays and never loads
+        the rest (the replay, about all of a checkpoint's bytes, or the envs).
+        """
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"no checkpoint in {self.directory}")
+        abstract_state = jax.tree.map(_abstract, abstract_state)
+        key_of = {id(x): _key(path) for path, x in jax.tree_util.tree_flatten_with_path(abstract_state)[0]}
+        sub = part(abstract_state)
+        leaves, treedef = jax.tree_util.tree_flatten(sub)
+        if any(id(x) not in key_of for x in leaves):
+            raise ValueError("part(state) must return a subtree of the state (its leaves, not copies)")
+        keys = [key_of[id(x)] for x in leaves]
+        target = {k: x for k, x in zip(keys, leaves) if int(np.prod(x.shape)) > 0}
+        try:
+            flat = ocp.PyTreeCheckpointer().restore(
+                os.path.join(self.directory, str(step), "state"),
+                args=ocp.args.PyTreeRestore(
+                    item=target, restore_args=ocp.checkpoint_utils.construct_restore_args(target),
+                    partial_restore=True))
+            meta = self._mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        except Exception as e:  # as restore: truncated / mismatched files raise many types
+            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise CheckpointError(f"checkpoint {step} in {self.directory} is unreadable "
+                                  f"({type(e).__name__}: {msg[:200]})") from None
+        vals = [jax.numpy.asarray(flat[k]) if k in target else jax.numpy.zeros(x.shape, x.dtype)
+                for k, x in zip(keys, leaves)]
+        return jax.tree_util.tree_unflatten(treedef, vals), dict(meta)
+
     def close(self) -> None:
         self._mngr.close()
 

@@ -172,6 +172,7 @@ def test_checkpoint_restore_continues_bit_exactly(fns, tmp_path):
     ck = checkpoint.Checkpointer(str(tmp_path / "ck"))
     ck.save(2, st, {"chunk": 2})
     abstract = jax.eval_shape(init, train.seed_keys(2, 2))
+    saved_agent = jax.device_get(st.seeds.agent)
     ref = []
     for _ in range(2):
         st, m = run_chunk(st)
@@ -184,6 +185,12 @@ def test_checkpoint_restore_continues_bit_exactly(fns, tmp_path):
         for k in r:
             np.testing.assert_array_equal(_host(m)[k], r[k], err_msg=k)
     assert run_chunk._cache_size() == compiled            # restored state reuses the compile
+    agent, meta = ck.restore_part(abstract, lambda s: s.seeds.agent)   # what the policy server reads
+    assert meta == {"chunk": 2}
+    assert jax.tree.structure(agent) == jax.tree.structure(saved_agent)
+    jax.tree.map(np.testing.assert_array_equal, jax.device_get(agent), saved_agent)
+    with pytest.raises(ValueError, match="subtree"):
+        ck.restore_part(abstract, lambda s: jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), s.seeds.agent))
     ck.close()
     with pytest.raises(checkpoint.CheckpointError, match="no checkpoint"):
         checkpoint.Checkpointer(str(tmp_path / "empty")).restore(abstract)
