@@ -130,7 +130,7 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "max_episode_steps": (int, "env steps per episode"),
     "image_size": (int, "wrist-camera image side in pixels"),
     "feature_dim": (int, "actor/critic trunk width"),
-    "conv_impl": (str, "encoder conv: xla (GPU), im2col (fast in lax.scan on CPU) or im2col_first (first layer as a patch matmul, xla after it; to be timed on GPU)"),
+    "conv_impl": (str, "encoder conv: xla (GPU), im2col (fast in lax.scan on CPU) or im2col_first (first layer as a patch matmul, xla after it; slower on an H100: 5.85 vs 4.00 ms per S2P update)"),
     "conv_dtype": (str, "encoder conv compute dtype: float32 (the paper) or bfloat16 (faster on GPU; "
                    "params, optimiser and heads stay float32)"),
     "augment_at_gather": (bool, "store replay frames edge-padded so the random shift is a crop in the "

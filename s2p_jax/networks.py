@@ -35,8 +35,8 @@ class Conv3x3S2(nn.Module):
     slower inside a loop body than outside (measured, jax 0.10.2). Channel-
     padded and NCHW variants of "xla" were measured on an H100 and removed
     (docs/benchmarks.md). The Encoder's "im2col_first" is im2col for the first
-    layer only (9 input channels, where cuDNN falls back to generic kernels and
-    the input preparation can fuse into the patch build) and "xla" after it.
+    layer only (9 input channels, where cuDNN falls back to generic kernels) and
+    "xla" after it; on an H100 it is slower than "xla" (5.85 vs 4.00 ms per S2P update).
     """
 
     features: int
