@@ -8,7 +8,8 @@ the state, so a checkpoint is about the replay's size (replay.buffer_bytes).
 The state is stored as a flat dict {leaf path: array} of its non-empty
 leaves: orbax refuses zero-size arrays (mjx.Data has several) and a flat dict
 keeps custom pytree nodes out of the file format. Restore rebuilds the tree
-from an abstract state (`jax.eval_shape(init, ...)`), so no init compile.
+from an abstract state (`jax.eval_shape(init, ...)`), so no init compile;
+`restore_part` reads one subtree only (the policy server's agents, without the replay).
 """
 from __future__ import annotations
 
@@ -57,9 +58,7 @@ class Checkpointer:
                 state=ocp.args.StandardRestore(target), meta=ocp.args.JsonRestore()))
             state = _unflat(abstract_state, out["state"])
         except Exception as e:  # orbax raises many types for truncated / mismatched files
-            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise CheckpointError(f"checkpoint {step} in {self.directory} is unreadable "
-                                  f"({type(e).__name__}: {msg[:200]})") from None
+            raise self._unreadable(step, e) from None
         return state, dict(out["meta"])
 
     def restore_part(self, abstract_state, part, step: int | None = None):
@@ -87,13 +86,16 @@ class Checkpointer:
                     item=target, restore_args=ocp.checkpoint_utils.construct_restore_args(target),
                     partial_restore=True))
             meta = self._mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-        except Exception as e:  # as restore: truncated / mismatched files raise many types
-            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise CheckpointError(f"checkpoint {step} in {self.directory} is unreadable "
-                                  f"({type(e).__name__}: {msg[:200]})") from None
+        except Exception as e:
+            raise self._unreadable(step, e) from None
         vals = [jax.numpy.asarray(flat[k]) if k in target else jax.numpy.zeros(x.shape, x.dtype)
                 for k, x in zip(keys, leaves)]
         return jax.tree_util.tree_unflatten(treedef, vals), dict(meta)
+
+    def _unreadable(self, step: int, e: Exception) -> CheckpointError:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        return CheckpointError(f"checkpoint {step} in {self.directory} is unreadable "
+                               f"({type(e).__name__}: {msg[:200]})")
 
     def close(self) -> None:
         self._mngr.close()
