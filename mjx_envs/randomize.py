@@ -15,7 +15,8 @@ around its default, then pulled towards the default:
 which is sampling from the full range's bounds interpolated towards the
 default (Maniwhere's schedulers move the bounds the same way). Strength 0
 gives exactly the default look and dynamics, bit for bit (every perturbation
-is multiplied by 0.0 and added), strength 1 the full ranges. `curriculum_strength` ramps it linearly with the training frames.
+is multiplied by 0.0 and added), strength 1 the full ranges.
+`curriculum_strength` ramps it linearly with the training frames.
 
 Everything here is a pure, jittable function of one env (the caller vmaps);
 the samples live in `State.info` (render params in "render_params", model
