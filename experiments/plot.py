@@ -42,20 +42,22 @@ def method_label(cfg: dict) -> str:
     label = LABELS.get(cfg["method"], cfg["method"])
     if cfg.get("action_repeat"):
         label += f" (AR={cfg['action_repeat']})"
-    for key, name in DEVIATIONS.items():
-        if cfg.get(key):
+    for key, (paper, name) in DEVIATIONS.items():
+        if cfg.get(key, paper) != paper:
             label += ", " + name(cfg[key])
     return label
 
 
-# Config fields that depart from the paper when set (docs/learning.md, docs/training.md).
-DEVIATIONS = {"reach_orientation_scale": lambda k: f"orient. shaping k={k:g}",
-              "terminal_on_success": lambda _: "terminal success"}
+# Config fields that depart from the paper when not at its value (docs/learning.md,
+# docs/training.md): field -> (the paper's value, label).
+DEVIATIONS = {"reach_orientation_scale": (0.0, lambda k: f"orient. shaping k={k:g}"),
+              "complete_dist_mm": (1.0, lambda mm: f"eps_f={mm:g} mm"),
+              "terminal_on_success": (False, lambda _: "terminal success")}
 
 
 def deviates(cfg: dict) -> bool:
     """A run with a deviation option from the paper (drawn dashed)."""
-    return any(cfg.get(key) for key in DEVIATIONS)
+    return any(cfg.get(key, paper) != paper for key, (paper, _) in DEVIATIONS.items())
 
 
 def aggregate(curves: dict):

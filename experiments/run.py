@@ -73,6 +73,7 @@ class RunConfig:
     force_penalty: bool = False
     terminal_on_success: bool = False
     reach_orientation_scale: float = 0.0
+    complete_dist_mm: float = 1.0
     action_repeat: int | None = None
     eval_every: int = 2_500
     eval_episodes: int = 10
@@ -119,6 +120,10 @@ FLAGS: dict[str, tuple[Any, str]] = {
                             "default: the paper's truncation, which bootstraps"),
     "reach_orientation_scale": (float, "deviation option (docs/learning.md): k in 1/rad; the reaching "
                                 "reward is multiplied by 1 - tanh(k * orientation error); 0 = the paper"),
+    "complete_dist_mm": (float, "eps_f: completion when the tip is within this distance of the hole's "
+                         "bottom centre, in mm; 1.0 = the paper. Deviation option (docs/learning.md): "
+                         "above the 1.25 mm clearance (e.g. 1.5), a peg pushed to the bottom against "
+                         "a wall completes"),
     "action_repeat": (int, "action repeat per primitive (default: 1 for S2P, 2 for DrQ-v2 and MAPLE, "
                       "1 for both under the force penalty)"),
     "eval_every": (int, "env frames between evaluations (also one at 0 and at the end)"),
@@ -258,6 +263,7 @@ def _load_config(logdir: str) -> dict:
         raise validate.UsageError(f"--resume: {path} is unreadable ({e})") from None
     # runs saved before the field existed stored unpadded replay frames
     saved.setdefault("augment_at_gather", False)
+    saved.setdefault("complete_dist_mm", 1.0)   # runs saved before the option: the paper's eps_f
     return saved
 
 
@@ -272,6 +278,7 @@ def _validate(cfg: RunConfig) -> None:
         validate.nonnegative_int(name, getattr(cfg, name))
     validate.num_envs(cfg.num_envs, 1 if ndev == 1 or cfg.num_seeds % ndev == 0 else ndev)
     validate.nonnegative_float("reach_orientation_scale", cfg.reach_orientation_scale)
+    validate.float_range("complete_dist_mm", cfg.complete_dist_mm, 0.1, 10.0)
     validate.choice("conv_impl", cfg.conv_impl, CONV_IMPLS)
     validate.choice("seed_updates", cfg.seed_updates, train.SEED_UPDATES)
     if cfg.seed_updates == "map" and ndev > 1:
@@ -368,7 +375,8 @@ def build(cfg: RunConfig) -> Built:
         task=cfg.task, observation="pixels", image_size=cfg.image_size,
         max_episode_steps=cfg.max_episode_steps,
         reward=env_lib.RewardConfig(force_penalty=cfg.force_penalty,
-                                    reach_orientation_scale=cfg.reach_orientation_scale),
+                                    reach_orientation_scale=cfg.reach_orientation_scale,
+                                    complete_dist=1e-3 * cfg.complete_dist_mm),
         domain_randomization=domain_randomization(cfg)))
     senv = wrappers.SchemeEnv(env, scheme)
     reset, auto_reset, eval_reset = senv.reset, senv.auto_reset, None
@@ -387,6 +395,8 @@ def build(cfg: RunConfig) -> Built:
         step_any=senv.step_any if senv.uniform else None,
         diagnostics=lambda st: {"stage": st.env.metrics["stage"].astype(jnp.float32),
                                 "tip_to_hole_mm": 1e3 * st.env.metrics["ds1"],
+                                "tip_to_bottom_mm": 1e3 * st.env.metrics["ds2"],
+                                "lateral_mm": 1e3 * st.env.metrics["lateral"],
                                 "orientation_err_deg": jnp.degrees(st.env.metrics["orientation_error"])},
         reset_takes_frames=cfg.domain_randomization, eval_reset=eval_reset)
     spec = _spec(cfg, scheme)

@@ -45,6 +45,12 @@ def nonnegative_float(flag: str, value) -> float:
     return float(value)
 
 
+def float_range(flag: str, value, low: float, high: float) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (low <= value <= high):
+        raise UsageError(f"--{flag}={value!r} must be a number in [{low}, {high}]")
+    return float(value)
+
+
 def int_range(flag: str, value, low: int, high: int) -> int:
     if not isinstance(value, int) or not (low <= value <= high):
         raise UsageError(f"--{flag}={value!r} must be an integer in [{low}, {high}]")

@@ -41,7 +41,7 @@ class RewardConfig:
     tanh_scale: float = 10.0        # lambda, 1/m
     align_dist: float = 0.005       # eps_a
     align_angle: float = 0.05       # delta_a, rad
-    complete_dist: float = 0.001    # eps_f
+    complete_dist: float = 0.001    # eps_f (below the 1.25 mm clearance: a bottomed peg must also be centred)
     force_penalty: bool = False
     force_threshold: float = 15.0   # N
     force_weight: float | None = None  # None: paper's per-task weight (0.8 X, 0.5 V), else 0.5
@@ -98,6 +98,9 @@ class EnvConfig:
             raise ValueError(f"timestep={self.timestep!r} must be > 0")
         if self.domain_randomization is not None:
             self.domain_randomization.validate()
+        if not self.reward.complete_dist > 0:
+            raise ValueError(f"complete_dist={self.reward.complete_dist!r} must be > 0 m "
+                             "(the paper's eps_f: 0.001)")
         if self.reward.reach_orientation_scale < 0:
             raise ValueError(f"reach_orientation_scale={self.reward.reach_orientation_scale!r} "
                              "must be >= 0 (0: the paper's reaching stage)")
@@ -356,10 +359,10 @@ class PegInHole:
         return jnp.max(jnp.where(active, jnp.arange(4), 0))
 
     def _metrics(self, data, force, blowup):
-        ds1, ds2, angle, depth, _ = self.pose_errors(data)
+        ds1, ds2, angle, depth, lateral = self.pose_errors(data)
         contact = data._impl.contact
         penetration = (jnp.maximum(-jnp.min(jnp.where(contact.efc_address >= 0, contact.dist, 0.0)), 0.0)
                        if contact.dist.shape[0] else jnp.zeros(()))
         return {"success": ds2 <= self.config.reward.complete_dist, "stage": self.stage(data),
-                "contact_force": jnp.linalg.norm(force), "depth": depth, "ds1": ds1,
-                "orientation_error": angle, "blowup": blowup, "penetration": penetration}
+                "contact_force": jnp.linalg.norm(force), "depth": depth, "ds1": ds1, "ds2": ds2,
+                "lateral": lateral, "orientation_error": angle, "blowup": blowup, "penetration": penetration}

@@ -81,6 +81,9 @@ def test_gpu_runs_names_deviations_and_kills_runs_that_ignore_sigterm():
     assert gpu_runs.run_name(["--task=x_shape", "--method=drqv2"], "D") == "D_x_shape_drqv2_s0x1"
     assert gpu_runs.run_name(["--reach_orientation_scale=2", "--num_seeds=3"], "D") == \
         "D_trapezoid_s2p_drqv2_orient2_s0x3"
+    assert gpu_runs.run_name(["--complete_dist_mm=1.5", "--reach_orientation_scale=2"], "D") == \
+        "D_trapezoid_s2p_drqv2_orient2_eps1.5_s0x1"
+    assert gpu_runs.run_name(["--complete_dist_mm=1"], "D") == "D_trapezoid_s2p_drqv2_s0x1"
     t0 = time.time()
     polite = subprocess.Popen(["sleep", "30"])                                  # dies on SIGTERM
     stubborn = subprocess.Popen(["bash", "-c", "trap '' TERM; sleep 30"])      # needs SIGKILL

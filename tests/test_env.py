@@ -86,6 +86,25 @@ def test_reach_orientation_shaping_option():
         env_lib.EnvConfig(reward=env_lib.RewardConfig(reach_orientation_scale=-1.0)).validate()
 
 
+def test_completion_distance_option():
+    """eps_f (complete_dist): the paper's 1 mm is below the 1.25 mm clearance, so a peg at the
+    bottom but 1.2 mm off-centre is still in the insertion stage; eps_f = 1.5 mm completes it."""
+    paper = make_env()
+    depth = float(paper.hole_top[2] - paper.hole_bottom[2]) - 1e-4
+    d = place(paper, (0.0012, 0.0, -depth))
+    reward, success = paper.reward(d, jnp.zeros(3))
+    assert not bool(success)
+    np.testing.assert_allclose(float(reward), 4 + 40 * depth, rtol=1e-4)
+    metrics = paper._metrics(d, jnp.zeros(3), blowup=jnp.zeros((), bool))
+    np.testing.assert_allclose([float(metrics["lateral"]), float(metrics["ds2"])],
+                               [0.0012, np.hypot(0.0012, 1e-4)], rtol=1e-3)
+    wide = make_env(reward=env_lib.RewardConfig(complete_dist=0.0015))
+    reward, success = wide.reward(d, jnp.zeros(3))
+    assert bool(success) and float(reward) == 10.0
+    with pytest.raises(ValueError, match="complete_dist=0.0"):
+        env_lib.EnvConfig(reward=env_lib.RewardConfig(complete_dist=0.0)).validate()
+
+
 def test_reset_state_renders_and_scores_as_a_full_forward():
     """The reset computes poses only (no collision/solver compile); what it feeds the
     observation, reward and metrics must equal a full mjx.forward of the same qpos."""

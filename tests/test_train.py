@@ -249,6 +249,9 @@ def test_plot_pools_seeds_per_task_and_method(tmp_path):
     # a deviation option is named in the label (and never pooled with the paper's config)
     shaped = {"task": "square", "method": "drqv2", "reach_orientation_scale": 2.0}
     assert plot.method_label(shaped) == "DrQ-v2, orient. shaping k=2" and plot.deviates(shaped)
+    eps = {"method": "s2p_drqv2", "reach_orientation_scale": 0.0, "complete_dist_mm": 1.5}
+    assert plot.method_label(eps) == "S2P-DrQ-v2, eps_f=1.5 mm" and plot.deviates(eps)
+    assert not plot.deviates({"method": "drqv2", "complete_dist_mm": 1.0, "terminal_on_success": False})
     assert plot.legend_label("S2P", {"trapezoid": {"S2P": 3}, "x_shape": {"S2P": 3, "DrQ": 1}}) == "S2P (n=3)"
     assert plot.legend_label("S2P", {"trapezoid": {"S2P": 1}, "x_shape": {"S2P": 2}}) == \
         "S2P (n: trapezoid 1, x-shape 2)"
@@ -267,6 +270,7 @@ def test_presets_resolve_and_validate(preset, tmp_path):
     assert all(c.startswith("python -m experiments.run") for c in presets.commands(preset))
     assert set(presets.GRIDS.get(preset, ((), ()))[1]) <= set(run.METHODS)     # every method runs
     assert cfg.reach_orientation_scale == (2.0 if preset == "shaped" else 0.0)
+    assert cfg.complete_dist_mm == 1.0                                          # the paper's eps_f
 
 
 @pytest.mark.parametrize("terminal", [False, True])

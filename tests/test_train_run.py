@@ -109,11 +109,21 @@ def test_resume_errors_leave_the_run_alone(runs):
     ("--max_episode_steps=21", "not a multiple of the 2 env steps"),
     ("--image_size=4", "--image_size=4 must be an integer in [8, 512]"),
     ("--seed_updates=pmap", "--seed_updates='pmap'; allowed: vmap, map"),
+    ("--complete_dist_mm=0", "--complete_dist_mm=0.0 must be a number in [0.1, 10.0]"),
 ])
 def test_bad_flags_one_line(flag, message, tmp_path):
     with pytest.raises(validate.UsageError) as e:
         run.resolve(TINY + [flag, f"--logdir={tmp_path}/x"])
     assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_complete_dist_flag_reaches_the_env_reward(tmp_path):
+    """--complete_dist_mm is eps_f in mm (the paper: 1.0); the env's success test uses it."""
+    cfg, _ = run.resolve(TINY + ["--complete_dist_mm=2", f"--logdir={tmp_path}/eps"])
+    reward = run.build(cfg).env.env.config.reward
+    assert cfg.complete_dist_mm == 2.0 and reward.complete_dist == pytest.approx(0.002)
+    cfg, _ = run.resolve(TINY + [f"--logdir={tmp_path}/paper"])
+    assert run.build(cfg).env.env.config.reward.complete_dist == pytest.approx(0.001)
 
 
 def test_every_method_is_implemented(tmp_path):

@@ -44,10 +44,15 @@ def _flag(args: list[str], name: str, default: str) -> str:
 
 
 def run_name(args: list[str], date: str) -> str:
-    """<date>_<task>_<method>[_orient<k>]_s<seed>x<num_seeds> (the results/ folder name)."""
+    """<date>_<task>_<method>[_orient<k>][_eps<mm>]_s<seed>x<num_seeds> (the results/ folder name).
+
+    The optional parts name the reward deviations of docs/learning.md.
+    """
     orient = _flag(args, "reach_orientation_scale", "0")
+    eps = _flag(args, "complete_dist_mm", "1.0")
     return "_".join([date, _flag(args, "task", "trapezoid"), _flag(args, "method", "s2p_drqv2"),
                      *([f"orient{orient}"] if float(orient) else []),
+                     *([f"eps{eps}"] if float(eps) != 1.0 else []),
                      f"s{_flag(args, 'seed', '0')}x{_flag(args, 'num_seeds', '1')}"])
 
 
@@ -170,7 +175,7 @@ def _print_curve(path: str) -> None:
     print("   eval success (mean over seeds): " + " ".join(pts))
     if last:
         keys = ("frames", "wall_seconds", "eval_return", "eval_max_stage", "eval_tip_to_hole_mm",
-                "eval_orientation_err_deg", "eval_action_abs_3", "eval_action_sat_3")
+                "eval_lateral_mm", "eval_tip_to_bottom_mm", "eval_orientation_err_deg", "eval_action_abs_3", "eval_action_sat_3")
         print("   last eval: " + ", ".join(f"{k}={last[k]:.4g}" for k in keys if last.get(k) is not None))
 
 
