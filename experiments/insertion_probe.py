@@ -4,7 +4,7 @@
 
 Every learning run went through evals that end in the insertion stage without
 completing (docs/learning.md). Completion needs the tip within eps_f = 1 mm of
-the hole's bottom centre, and the clearance lets it sit up to 1.25 mm off-centre.
+the hole's bottom centre, and the clearance is 1.25 mm per side.
 This probe starts the peg upright 2 mm above the hole with a lateral offset
 (radius `--offsets_mm` along `--directions` directions) and a yaw error, then runs fixed commands on the real env (state
 observation, no rendering):

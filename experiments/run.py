@@ -121,9 +121,9 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "reach_orientation_scale": (float, "deviation option (docs/learning.md): k in 1/rad; the reaching "
                                 "reward is multiplied by 1 - tanh(k * orientation error); 0 = the paper"),
     "complete_dist_mm": (float, "eps_f: completion when the tip is within this distance of the hole's "
-                         "bottom centre, in mm; 1.0 = the paper. Deviation option (docs/learning.md): "
-                         "above the 1.25 mm clearance (e.g. 1.5), a peg pushed to the bottom against "
-                         "a wall completes"),
+                         "bottom centre, in mm; 1.0 = the paper. Deviation option (docs/learning.md): a "
+                         "peg at the bottom sits up to 1.7 mm off-centre (clearance 1.25 mm), so at 2 "
+                         "every peg pushed to the bottom completes"),
     "action_repeat": (int, "action repeat per primitive (default: 1 for S2P, 2 for DrQ-v2 and MAPLE, "
                       "1 for both under the force penalty)"),
     "eval_every": (int, "env frames between evaluations (also one at 0 and at the end)"),
