@@ -94,6 +94,45 @@ def test_gpu_runs_names_deviations_and_kills_runs_that_ignore_sigterm():
     assert walls["q"] < 1.0 and polite.returncode == -15 and stubborn.returncode == -9
 
 
+def test_gpu_runs_code_digest_matches_its_commit_and_catches_a_wrong_one(tmp_path, capsys):
+    """The device tree has no .git: run.json's code_digest is checked here against the
+    commit the caller passed; a wrong hash or an uncommitted edit is a mismatch."""
+    import subprocess
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
+    import gpu_runs
+
+    repo = tmp_path / "repo"
+    (repo / "s2p_jax").mkdir(parents=True)
+    (repo / "s2p_jax" / "a.py").write_text("x = 1\n")
+    (repo / "README.md").write_text("not code\n")
+
+    def git(*args):
+        return subprocess.run(["git", "-C", str(repo), "-c", "user.name=t", "-c", "user.email=t@t", *args],
+                              check=True, capture_output=True, text=True).stdout.strip()
+    git("init", "-q")
+    git("add", "-A")
+    git("commit", "-q", "-m", "one")
+    first = git("rev-parse", "--short", "HEAD")
+    (repo / "s2p_jax" / "a.py").write_text("x = 2\n")
+    edited = gpu_runs.code_digest(str(repo))
+    git("commit", "-qam", "two")
+    second = git("rev-parse", "--short", "HEAD")
+    (repo / "README.md").write_text("docs do not count\n")
+    assert gpu_runs.code_digest(str(repo)) == edited == gpu_runs.commit_digest(str(repo), second)
+    assert gpu_runs.commit_digest(str(repo), first) != edited
+    runs = []
+    for name, commit in (("right", second), ("wrong", first), ("absent", "deadbee")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "run.json").write_text(json.dumps({"commit": commit, "code_digest": edited}))
+        runs.append(str(tmp_path / name))
+    assert gpu_runs.verify(runs[:1], str(repo))
+    assert not gpu_runs.verify(runs[1:2], str(repo)) and not gpu_runs.verify(runs[2:], str(repo))
+    out = capsys.readouterr().out
+    assert f"right: ok: commit {second}" in out and "wrong: MISMATCH" in out and "not in" in out
+
+
 def test_gpu_runs_keeps_the_record_of_every_call_of_a_resumed_run(tmp_path):
     """run.json of a run cut and resumed twice lists the three calls and their total wall clock."""
     import sys

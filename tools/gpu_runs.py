@@ -11,11 +11,18 @@ the others: `run.json` records how many ran together). Per run, the small
 files (config.json, metrics.jsonl, the last eval GIF, the log tail and
 run.json with the exact command, commit, device, date and wall-clock) go
 into OUT/TAG.tar.gz, which unpacks as results/<date>_<task>_<method>_...
+
+The device copy has no .git, so `--commit` is whatever the caller passed.
+run.json also records `code_digest`, a hash of the code the run imported
+(the .py files of the package folders and pyproject.toml), and `python tools/gpu_runs.py --verify results/<run> ...`
+checks it here against the recorded commit: a wrong hash or a tree with
+uncommitted changes shows as a mismatch.
 """
 from __future__ import annotations
 
 import argparse
 import datetime
+import hashlib
 import json
 import os
 import shlex
@@ -34,6 +41,67 @@ def _device() -> str:
                               capture_output=True, text=True, timeout=30).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+CODE_DIRS = ("mjx_envs", "s2p_jax", "experiments", "tools")
+
+
+def _is_code(path: str) -> bool:
+    return path == "pyproject.toml" or (path.endswith(".py") and path.split("/", 1)[0] in CODE_DIRS)
+
+
+def _digest(files: dict[str, bytes]) -> str:
+    h = hashlib.sha256()
+    for path in sorted(files):
+        h.update(path.encode() + b"\0" + hashlib.sha256(files[path]).digest())
+    return h.hexdigest()[:16]
+
+
+def code_digest(root: str) -> str:
+    """Hash of the Python code and pyproject.toml under `root` (what a run imports)."""
+    files = {}
+    for top in CODE_DIRS:
+        for d, dirs, names in os.walk(os.path.join(root, top)):
+            dirs[:] = [x for x in dirs if x != "__pycache__"]
+            for n in names:
+                rel = os.path.relpath(os.path.join(d, n), root).replace(os.sep, "/")
+                if _is_code(rel):
+                    with open(os.path.join(d, n), "rb") as fh:
+                        files[rel] = fh.read()
+    if os.path.exists(os.path.join(root, "pyproject.toml")):
+        with open(os.path.join(root, "pyproject.toml"), "rb") as fh:
+            files["pyproject.toml"] = fh.read()
+    return _digest(files)
+
+
+def commit_digest(repo: str, commit: str) -> str:
+    """code_digest of the tree of `commit` in the git repository `repo`."""
+    names = subprocess.run(["git", "-C", repo, "ls-tree", "-r", "--name-only", commit], check=True,
+                           capture_output=True, text=True).stdout.split()
+    return _digest({n: subprocess.run(["git", "-C", repo, "show", f"{commit}:{n}"], check=True,
+                                      capture_output=True).stdout for n in names if _is_code(n)})
+
+
+def verify(run_dirs: list[str], repo: str) -> bool:
+    """Print, per results folder, whether its code_digest matches its recorded commit."""
+    ok = True
+    for d in run_dirs:
+        with open(os.path.join(d, "run.json")) as fh:
+            info = json.load(fh)
+        if "code_digest" not in info:
+            print(f"{d}: no code_digest (recorded before it existed); commit {info.get('commit')}")
+            continue
+        try:
+            want = commit_digest(repo, info["commit"])
+        except subprocess.CalledProcessError:
+            print(f"{d}: MISMATCH: commit {info['commit']!r} is not in {repo}")
+            ok = False
+            continue
+        match = want == info["code_digest"]
+        ok &= match
+        print(f"{d}: {'ok' if match else 'MISMATCH'}: commit {info['commit']} "
+              f"(digest {want}), run {info['code_digest']}")
+    return ok
 
 
 def _flag(args: list[str], name: str, default: str) -> str:
@@ -97,6 +165,11 @@ def with_earlier_segments(path: str, info: dict) -> dict:
 
 
 def main(argv=None):
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv and argv[0] == "--verify":
+        repo = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+        sys.exit(0 if verify(argv[1:], repo) else 1)
     p = argparse.ArgumentParser(prog="gpu_runs", description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True)
     p.add_argument("--tag", required=True)
@@ -112,6 +185,7 @@ def main(argv=None):
     a = p.parse_args(argv)
     date = datetime.date.today().isoformat()
     device = _device()
+    digest = code_digest(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
     cache = compile_cache.cache_dir()
     cached = sum(len(f) for _, _, f in os.walk(cache)) if os.path.isdir(cache) else 0
     procs = []
@@ -135,7 +209,7 @@ def main(argv=None):
         for name, logdir, args, proc, t0, log in procs:
             log.close()
             info = {"command": "python -m experiments.run " + " ".join(args),
-                    "commit": a.commit, "device": device, "date": date,
+                    "commit": a.commit, "code_digest": digest, "device": device, "date": date,
                     "wall_seconds": round(walls[name], 1), "returncode": proc.returncode,
                     "concurrent_runs": len(procs), "resumed": "--resume" in proc.args,
                     # compile time is only "compile included" with a cold cache
