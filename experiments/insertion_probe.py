@@ -95,6 +95,23 @@ def main(argv=None):
                 rd, rlat, rds2, _, rdone = rec[i] * np.array([1e3, 1e3, 1e3, 1, 1])
                 print(f"{task:10s} {dx:5.2f} {deg:4d} | {d:6.2f} {lat:5.2f} {ds2:5.2f} {bool(done)!s:5} | "
                       f"{mode:15s}: {rd:6.2f} {rlat:5.2f} {rds2:5.2f} {bool(rdone)!s:5}")
+        print(summary(task, res))
+
+
+def summary(task: str, res: dict, bottom_mm: float = 20.0) -> str:
+    """One line: how many starts reached the bottom, where they sat, and what completed."""
+    push = next(iter(res.values()))[0]
+    depth, lateral, ds2, done = 1e3 * push[:, 0], 1e3 * push[:, 1], 1e3 * push[:, 2], push[:, 4] > 0
+    bottomed = depth > bottom_mm
+    line = f"# {task}: {int(bottomed.sum())} of {len(depth)} starts reached the bottom"
+    if not bottomed.any():
+        return line
+    line += (f", {lateral[bottomed].min():.2f}-{lateral[bottomed].max():.2f} mm off-centre "
+             f"(ds2 <= {ds2[bottomed].max():.2f} mm); {int(done[bottomed].sum())} completed on the push")
+    left = bottomed & ~done
+    for mode, (_, rec) in res.items():
+        line += f"; {mode}: {int((rec[:, 4] > 0)[left].sum())} of the other {int(left.sum())} completed"
+    return line
 
 
 if __name__ == "__main__":

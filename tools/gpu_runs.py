@@ -120,7 +120,7 @@ def run_name(args: list[str], date: str) -> str:
     eps = _flag(args, "complete_dist_mm", "1.0")
     return "_".join([date, _flag(args, "task", "trapezoid"), _flag(args, "method", "s2p_drqv2"),
                      *([f"orient{orient}"] if float(orient) else []),
-                     *([f"eps{eps}"] if float(eps) != 1.0 else []),
+                     *([f"eps{float(eps):g}"] if float(eps) != 1.0 else []),
                      f"s{_flag(args, 'seed', '0')}x{_flag(args, 'num_seeds', '1')}"])
 
 
