@@ -60,6 +60,9 @@ def test_outputs(runs):
     last = lines[-1]
     assert 0 <= last["eval_stage"] <= last["eval_max_stage"] <= 3
     assert 0 < last["eval_tip_to_hole_mm"] < 200 and 0 <= last["eval_orientation_err_deg"] < 60
+    # the tip's distance to the hole axis and to the bottom centre (25 mm below the top centre)
+    lateral, top, bottom = last["eval_lateral_mm"], last["eval_tip_to_hole_mm"], last["eval_tip_to_bottom_mm"]
+    assert 0 <= lateral <= min(top, bottom) + 1e-3 and abs(top - bottom) <= 25.0 + 1e-3
     steps = sorted(int(s) for s in os.listdir(os.path.join(d, "checkpoints")) if s.isdigit())
     assert steps[-1] == 4
     assert any(f.endswith(".gif") for f in os.listdir(os.path.join(d, "videos")))
