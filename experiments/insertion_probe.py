@@ -6,8 +6,8 @@ Every learning run went through evals that end in the insertion stage without
 completing (docs/learning.md). Completion needs the tip within eps_f = 1 mm of
 the hole's bottom centre, and the clearance is 1.25 mm per side.
 This probe starts the peg upright 2 mm above the hole with a lateral offset
-(radius `--offsets_mm` along `--directions` directions) and a yaw error, then runs fixed commands on the real env (state
-observation, no rendering):
+(radius `--offsets_mm` along `--directions` directions) and a yaw error, then
+runs fixed commands on the real env (state observation, no rendering):
 
 - `push`: a_z = -1 for `--push_steps` env steps (what a saturated insertion
   action does; S2P's insertion primitive moves only z);
@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_envs import env as env_lib
+from mjx_envs import env as env_lib, shapes
 
 
 def probe(task: str, offsets_mm, yaw_deg: float, push_steps: int, recentre_steps: int, directions: int = 1):
@@ -54,7 +54,7 @@ def probe(task: str, offsets_mm, yaw_deg: float, push_steps: int, recentre_steps
 
         def phase(carry, fn, n):
             carry, _ = jax.lax.scan(lambda c, _: step(c, fn), carry, None, length=n)
-            ds1, ds2, angle, depth, lateral = env.pose_errors(carry[0].data)
+            _, ds2, angle, depth, lateral = env.pose_errors(carry[0].data)
             return carry, jnp.stack([depth, lateral, ds2, angle, carry[1].astype(jnp.float32)])
 
         carry = (state, jnp.zeros((), bool))
@@ -73,7 +73,7 @@ def probe(task: str, offsets_mm, yaw_deg: float, push_steps: int, recentre_steps
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--tasks", nargs="+", default=["trapezoid", "x_shape"])
+    p.add_argument("--tasks", nargs="+", default=["trapezoid", "x_shape"], choices=shapes.TASKS)
     p.add_argument("--offsets_mm", type=float, nargs="+", default=[0.0, 0.5, 0.9, 1.1, 1.5, 2.5, 4.0])
     p.add_argument("--yaw_deg", type=float, default=0.5)
     p.add_argument("--push_steps", type=int, default=25)
@@ -81,6 +81,9 @@ def main(argv=None):
     p.add_argument("--directions", type=int, default=1,
                    help="start offsets along this many directions (1: +x only)")
     args = p.parse_args(argv)
+    if args.directions < 1 or min(args.push_steps, args.recentre_steps) < 1:
+        p.error(f"--directions={args.directions}, --push_steps={args.push_steps} and "
+                f"--recentre_steps={args.recentre_steps} must all be >= 1")
     print(f"# {datetime.date.today()} jax {jax.__version__} on {jax.devices()[0].platform}; "
           f"start 2 mm above the hole, yaw {args.yaw_deg} deg; push {args.push_steps} steps, "
           f"then recentre {args.recentre_steps} steps")
