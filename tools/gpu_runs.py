@@ -14,7 +14,10 @@ into OUT/TAG.tar.gz, which unpacks as results/<date>_<task>_<method>_...
 
 The device copy has no .git, so `--commit` is whatever the caller passed.
 run.json also records `code_digest`, a hash of the code the run imported
-(the .py files of the package folders and pyproject.toml), and `python tools/gpu_runs.py --verify results/<run> ...`
+(the .py files of the package folders and pyproject.toml), and
+
+    python tools/gpu_runs.py --verify results/<run> ...
+
 checks it here against the recorded commit: a wrong hash or a tree with
 uncommitted changes shows as a mismatch.
 """
