@@ -31,12 +31,16 @@ import numpy as np
 from mjx_envs import env as env_lib, shapes
 
 
+# (name, a_z held while xy is commanded back to the centre)
+RECENTRE_MODES = (("push+xy", -1.0), ("xy, no push", 0.0))
+
+
 def probe(task: str, offsets_mm, yaw_deg: float, push_steps: int, recentre_steps: int, directions: int = 1):
     """Per start (offset radius x direction, radius-major): end-of-phase (depth, lateral, ds2, angle, done)."""
     env = env_lib.PegInHole(env_lib.EnvConfig(task=task, observation="state"))
     scale = env.config.pos_action_scale
 
-    def run(start_xy, z_during_recentre):
+    def run(start_xy):
         state = env.state_at(jnp.concatenate([start_xy, jnp.array([0.002])]), jnp.deg2rad(yaw_deg))
 
         def step(carry, cmd_fn):
@@ -48,27 +52,26 @@ def probe(task: str, offsets_mm, yaw_deg: float, push_steps: int, recentre_steps
         def push(s):
             return jnp.array([0.0, 0.0, -1.0, 0.0])
 
-        def recentre(s):
-            rel = env.state_obs(s.data)[:2]
-            return jnp.concatenate([jnp.clip(-rel / scale, -1, 1), jnp.array([z_during_recentre, 0.0])])
+        def recentre(z):
+            def cmd(s):
+                rel = env.state_obs(s.data)[:2]
+                return jnp.concatenate([jnp.clip(-rel / scale, -1, 1), jnp.array([z, 0.0])])
+            return cmd
 
         def phase(carry, fn, n):
             carry, _ = jax.lax.scan(lambda c, _: step(c, fn), carry, None, length=n)
             _, ds2, angle, depth, lateral = env.pose_errors(carry[0].data)
             return carry, jnp.stack([depth, lateral, ds2, angle, carry[1].astype(jnp.float32)])
 
-        carry = (state, jnp.zeros((), bool))
-        carry, after_push = phase(carry, push, push_steps)
-        _, after_recentre = phase(carry, recentre, recentre_steps)
-        return after_push, after_recentre
+        carry, after_push = phase((state, jnp.zeros((), bool)), push, push_steps)
+        # both recentre modes continue from the same pushed state
+        return after_push, [phase(carry, recentre(z), recentre_steps)[1] for _, z in RECENTRE_MODES]
 
     angles = 2 * np.pi * np.arange(directions) / directions
     starts = np.asarray(offsets_mm)[:, None, None] * 1e-3 * np.stack([np.cos(angles), np.sin(angles)], -1)
     starts = jnp.asarray(starts.reshape(-1, 2), jnp.float32)
-    out = {}
-    for name, z in (("push+xy", -1.0), ("xy, no push", 0.0)):
-        out[name] = jax.device_get(jax.jit(jax.vmap(lambda d: run(d, z)))(starts))
-    return out
+    after_push, after_recentre = jax.device_get(jax.jit(jax.vmap(run))(starts))
+    return {name: (after_push, rec) for (name, _), rec in zip(RECENTRE_MODES, after_recentre)}
 
 
 def main(argv=None):

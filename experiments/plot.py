@@ -16,6 +16,8 @@ import os
 
 import numpy as np
 
+from experiments import presets
+
 LABELS = {"s2p_drqv2": "S2P-DrQ-v2", "drqv2": "DrQ-v2", "s2p_sac": "S2P-SAC", "maple": "MAPLE",
           "svea": "S2P-SVEA"}
 COLORS = {"s2p_drqv2": "tab:red", "drqv2": "tab:blue", "s2p_sac": "tab:green", "maple": "tab:orange",
@@ -42,22 +44,26 @@ def method_label(cfg: dict) -> str:
     label = LABELS.get(cfg["method"], cfg["method"])
     if cfg.get("action_repeat"):
         label += f" (AR={cfg['action_repeat']})"
-    for key, (paper, name) in DEVIATIONS.items():
-        if cfg.get(key, paper) != paper:
+    for key, name in DEVIATIONS.items():
+        if _deviates(cfg, key):
             label += ", " + name(cfg[key])
     return label
 
 
-# Config fields that depart from the paper when not at its value (docs/learning.md,
-# docs/training.md): field -> (the paper's value, label).
-DEVIATIONS = {"reach_orientation_scale": (0.0, lambda k: f"orient. shaping k={k:g}"),
-              "complete_dist_mm": (1.0, lambda mm: f"eps_f={mm:g} mm"),
-              "terminal_on_success": (False, lambda _: "terminal success")}
+# Config fields that depart from the paper when not at its value, presets.DEFAULT
+# (docs/learning.md, docs/training.md): field -> label.
+DEVIATIONS = {"reach_orientation_scale": lambda k: f"orient. shaping k={k:g}",
+              "complete_dist_mm": lambda mm: f"eps_f={mm:g} mm",
+              "terminal_on_success": lambda _: "terminal success"}
+
+
+def _deviates(cfg: dict, key: str) -> bool:
+    return cfg.get(key, presets.DEFAULT[key]) != presets.DEFAULT[key]
 
 
 def deviates(cfg: dict) -> bool:
     """A run with a deviation option from the paper (drawn dashed)."""
-    return any(cfg.get(key, paper) != paper for key, (paper, _) in DEVIATIONS.items())
+    return any(_deviates(cfg, key) for key in DEVIATIONS)
 
 
 def aggregate(curves: dict):

@@ -12,7 +12,8 @@ TASKS = ("square", "rectangle", "horizontal", "vertical", "triangle", "trapezoid
 
 # The paper's appendix table (plus DrQ-v2 defaults where it is silent).
 DEFAULT = dict(frames=60_000, num_envs=64, num_seeds=1, utd=2, batch_size=256, image_size=96,
-               force_penalty=False, reach_orientation_scale=0.0, complete_dist_mm=1.0, action_repeat=None,
+               force_penalty=False, terminal_on_success=False, reach_orientation_scale=0.0, complete_dist_mm=1.0,
+               action_repeat=None,
                eval_every=2_500, eval_episodes=10,
                checkpoint_every=10_000, log_every=2_560, warmup_frames=4_000,
                num_expl_frames=4_000, max_episode_steps=200, channels=(32, 64, 128, 256),
