@@ -1,6 +1,7 @@
 """Success rate vs frames, mean +- std over seeds, one panel per task (the paper's Fig. rr_2).
 
     python -m experiments.plot RUN_DIR [RUN_DIR ...] --out=curves.png
+    python -m experiments.plot RUN_DIR [RUN_DIR ...] --table     # the same numbers, as markdown
 
 Each RUN_DIR is an experiments.run directory (config.json + metrics.jsonl);
 runs of the same task and method (e.g. separate seed runs) are pooled. The
@@ -85,12 +86,9 @@ def legend_label(label: str, seeds: dict) -> str:
     return f"{label} (n: " + ", ".join(f"{t.replace('_', '-')} {k}" for t, k in counts.items()) + ")"
 
 
-def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_success") -> str:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    groups = collections.defaultdict(dict)             # task -> label -> {seed: curve}
+def group_runs(run_dirs, metric: str = "eval_success"):
+    """task -> label -> {seed: (frames, values)}, and label -> (method, deviates)."""
+    groups = collections.defaultdict(dict)
     methods = {}
     for d in run_dirs:
         cfg, curves = load_run(d, metric)
@@ -98,6 +96,40 @@ def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_succe
         label = method_label(cfg)
         methods[label] = (cfg["method"], deviates(cfg))
         groups[task].setdefault(label, {}).update(curves)
+    return groups, methods
+
+
+def table(run_dirs, metric: str = "eval_success") -> str:
+    """One markdown table per task: each eval point, per method the seeds' values
+    (s0 / s1 / ...) and their mean +- population std, as the plot draws them."""
+    groups, _ = group_runs(run_dirs, metric)
+    out = []
+    for task in sorted(groups):
+        labels = sorted(l for l, c in groups[task].items() if c)
+        frames = sorted(set().union(*(f.tolist() for l in labels for f, _ in groups[task][l].values())))
+        out += [f"{task}:", "", "| frames | " + " | ".join(
+            f"{l} ({'/'.join(f's{s}' for s in sorted(groups[task][l]))}) | mean +- std" for l in labels) + " |",
+                "|---:|" + "---|---:|" * len(labels)]
+        for f in frames:
+            cells = []
+            for l in labels:
+                vals = [dict(zip(*map(np.ndarray.tolist, groups[task][l][s]))).get(f)
+                        for s in sorted(groups[task][l])]
+                got = [v for v in vals if v is not None]
+                cells.append(" / ".join("-" if v is None else f"{v:.2f}" for v in vals))
+                cells.append(f"{np.mean(got):.2f} +- {np.std(got):.2f}" + ("" if len(got) == len(vals)
+                                                                            else f" (n={len(got)})"))
+            out.append(f"| {f / 1e3:.1f}K | " + " | ".join(cells) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_success") -> str:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups, methods = group_runs(run_dirs, metric)     # task -> label -> {seed: curve}
     tasks = sorted(groups)
     cols = min(5, len(tasks))
     rows = math.ceil(len(tasks) / cols)
@@ -154,11 +186,13 @@ def main(argv=None):
     p.add_argument("--title", default=None, help="figure title")
     p.add_argument("--metric", default="eval_success", choices=sorted(METRICS),
                    help="curve to draw [default: eval_success]")
+    p.add_argument("--table", action="store_true",
+                   help="print the curves' numbers as markdown tables instead of drawing them")
     args = p.parse_args(argv)
     for d in args.run_dirs:
         if not os.path.isfile(os.path.join(d, "metrics.jsonl")):
             raise SystemExit(f"error: {d} is not a run directory (no metrics.jsonl)")
-    print(plot(args.run_dirs, args.out, args.title, args.metric))
+    print(table(args.run_dirs, args.metric) if args.table else plot(args.run_dirs, args.out, args.title, args.metric))
 
 
 if __name__ == "__main__":

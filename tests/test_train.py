@@ -246,6 +246,12 @@ def test_plot_pools_seeds_per_task_and_method(tmp_path):
     assert n == 3 and len(x) == 7 and mean[-1] == 1.0 and std[0] > 0
     out = plot.plot(dirs, str(tmp_path / "fig.png"))
     assert os.path.getsize(out) > 10_000
+    # the table prints the same numbers: seed values and mean +- population std at each eval
+    lines = plot.table(dirs).splitlines()
+    assert lines[0] == "square:" and "x_shape:" in lines
+    row = next(l for l in lines if l.startswith("| 30.0K"))       # square, 30K: s2p 1.0 / 1.0 / 1.0, drqv2 .5/.55/.6
+    assert row == "| 30.0K | 0.50 / 0.55 / 0.60 | 0.55 +- 0.04 | 1.00 / 1.00 / 1.00 | 1.00 +- 0.00 |"
+    assert "DrQ-v2 (s0/s1/s2) | mean +- std | S2P-DrQ-v2 (s0/s1/s2)" in lines[2]
     # a deviation option is named in the label (and never pooled with the paper's config)
     shaped = {"task": "square", "method": "drqv2", "reach_orientation_scale": 2.0}
     assert plot.method_label(shaped) == "DrQ-v2, orient. shaping k=2" and plot.deviates(shaped)
