@@ -117,11 +117,22 @@ def table(run_dirs, metric: str = "eval_success") -> str:
                         for s in sorted(groups[task][l])]
                 got = [v for v in vals if v is not None]
                 cells.append(" / ".join("-" if v is None else f"{v:.2f}" for v in vals))
-                cells.append(f"{np.mean(got):.2f} +- {np.std(got):.2f}" + ("" if len(got) == len(vals)
-                                                                            else f" (n={len(got)})"))
+                cells.append("-" if not got else f"{np.mean(got):.2f} +- {np.std(got):.2f}"
+                             + ("" if len(got) == len(vals) else f" (n={len(got)})"))
             out.append(f"| {f / 1e3:.1f}K | " + " | ".join(cells) + " |")
         out.append("")
     return "\n".join(out)
+
+
+def line_styles(methods: dict) -> dict:
+    """label -> line style: a method's paper config solid, its deviations dashed, then
+    dotted and dash-dot when one method has several (the colour names the method)."""
+    styles, taken = {}, collections.defaultdict(list)
+    for label, (method, dev) in sorted(methods.items(), key=lambda kv: (kv[1][1], kv[0])):
+        free = [s for s in (["--", ":", "-."] if dev else ["-", "--", ":", "-."]) if s not in taken[method]]
+        styles[label] = free[0] if free else "-."
+        taken[method].append(styles[label])
+    return styles
 
 
 def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_success") -> str:
@@ -133,21 +144,23 @@ def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_succe
     tasks = sorted(groups)
     cols = min(5, len(tasks))
     rows = math.ceil(len(tasks) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.6 * rows), squeeze=False)
+    longest = max(len(legend_label(l, {"": {l: 10}})) for g in groups.values() for l in g)
+    width = max(3.2 * cols, longest / 12, len(title or "") / 10)  # room for one legend column
+    fig, axes = plt.subplots(rows, cols, figsize=(width, 2.6 * rows), squeeze=False)
+    styles = line_styles(methods)
     for ax, task in zip(axes.flat, tasks):
         fmax = 0.0
         for label, curves in sorted(groups[task].items()):
             if not curves:
                 continue
             x, mean, std, n = aggregate(curves)
-            method, dashed = methods[label]
+            method, _ = methods[label]
             c = COLORS.get(method)
             if metric == "eval_success":
                 lo, hi, k = np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), 100
             else:
                 lo, hi, k = mean - std, mean + std, 1
-            ax.plot(x / 1e3, k * mean, color=c, label=f"{label} (n={n})", lw=1.6,
-                    ls="--" if dashed else "-")
+            ax.plot(x / 1e3, k * mean, color=c, label=f"{label} (n={n})", lw=1.6, ls=styles[label])
             ax.fill_between(x / 1e3, k * lo, k * hi, color=c, alpha=0.2, lw=0)
             fmax = max(fmax, x.max())
         if fmax:

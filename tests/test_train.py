@@ -252,6 +252,21 @@ def test_plot_pools_seeds_per_task_and_method(tmp_path):
     row = next(l for l in lines if l.startswith("| 30.0K"))       # square, 30K: s2p 1.0 / 1.0 / 1.0, drqv2 .5/.55/.6
     assert row == "| 30.0K | 0.50 / 0.55 / 0.60 | 0.55 +- 0.04 | 1.00 / 1.00 / 1.00 | 1.00 +- 0.00 |"
     assert "DrQ-v2 (s0/s1/s2) | mean +- std | S2P-DrQ-v2 (s0/s1/s2)" in lines[2]
+    # a run cut short (S2P, square: seed 2 at 30K, the others at 40K) leaves its later evals empty
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    (cut / "config.json").write_text((tmp_path / "square_s2p_drqv2" / "config.json").read_text())
+    with open(tmp_path / "square_s2p_drqv2" / "metrics.jsonl") as fh:
+        lines_in = [json.loads(l) for l in fh]
+    (cut / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines_in
+                                               if x["frames"] <= (30_000 if x["seed"] == 2 else 40_000)))
+    rows = plot.table([str(cut), str(tmp_path / "square_drqv2")]).splitlines()
+    assert "| 40.0K | 0.67 / 0.72 / 0.77 | 0.72 +- 0.04 | 1.00 / 1.00 / - | 1.00 +- 0.00 (n=2) |" in rows
+    assert "| 60.0K | 1.00 / 1.00 / 1.00 | 1.00 +- 0.00 | - / - / - | - |" in rows
+    # one method's paper config is solid and its deviations get distinct styles
+    styles = plot.line_styles({"S2P": ("s2p_drqv2", False), "S2P, k=2": ("s2p_drqv2", True),
+                               "S2P, k=2, eps": ("s2p_drqv2", True), "DrQ, k=2": ("drqv2", True)})
+    assert styles == {"S2P": "-", "S2P, k=2": "--", "S2P, k=2, eps": ":", "DrQ, k=2": "--"}
     # a deviation option is named in the label (and never pooled with the paper's config)
     shaped = {"task": "square", "method": "drqv2", "reach_orientation_scale": 2.0}
     assert plot.method_label(shaped) == "DrQ-v2, orient. shaping k=2" and plot.deviates(shaped)

@@ -2,7 +2,7 @@
 # One device call: scripted-policy success on all tasks (compile-bound, run in
 # parallel), then the timing benchmarks one at a time. Usage on the device:
 #   bash tools/gpu_session.sh [sections...]   (default: oracle learner train)
-# sections: oracle learner variants convs one learnerprof quick control seedpick seedprof pair train seeds sweep
+# sections: oracle learner variants convs one queue learnerprof quick control seedpick seedprof pair train seeds sweep
 # (seedpick before pair or seeds: they run their seeds in the learner mode it found fastest;
 #  without it pair uses --seed_updates=auto, i.e. map on one GPU)
 set -u
@@ -70,6 +70,21 @@ for s in $sections; do
       echo "== one run"; python tools/gpu_runs.py --out "$out" --tag "one_${RUN_TASK:-x_shape}_${RUN_METHOD:-s2p_drqv2}_s${RUN_SEED:-0}" \
         --commit "${COMMIT:-unknown}" --root "$PWD/runs/device" --resume --timeout $((${ONE_END:-560} - SECONDS)) --grace 25 -- \
         "--task=${RUN_TASK:-x_shape} --method=${RUN_METHOD:-s2p_drqv2} --seed=${RUN_SEED:-0} --eval_every=5000 ${RUN_ARGS:---reach_orientation_scale=2}" ;;
+    queue)  # issue 6: 1-seed runs one after another (RUN_QUEUE="s2p_drqv2:0 drqv2:0 ..." on RUN_TASK with RUN_ARGS),
+      # each in what is left of QUEUE_END s; finished runs are skipped and cut ones resumed when the warm
+      # machine is called again; none starts with less than QUEUE_MIN s left (it would only compile)
+      dev="$PWD/runs/device"; mkdir -p "$dev"
+      for item in ${RUN_QUEUE:-s2p_drqv2:0 drqv2:0}; do
+        m=${item%%:*}; sd=${item##*:}; tag="q_${RUN_TASK:-x_shape}_${m}_s${sd}"
+        if [ -e "$dev/$tag.done" ]; then echo "== $tag: done in an earlier call"; continue; fi
+        left=$((${QUEUE_END:-555} - SECONDS))
+        if [ "$left" -lt "${QUEUE_MIN:-150}" ]; then echo "== $tag: not started, ${left} s left"; continue; fi
+        python tools/gpu_runs.py --out "$out" --tag "$tag" --commit "${COMMIT:-unknown}" --root "$dev" --resume \
+          --timeout $((left - 30)) --grace 25 -- \
+          "--task=${RUN_TASK:-x_shape} --method=$m --seed=$sd --eval_every=5000 ${RUN_ARGS:---reach_orientation_scale=2}" \
+          | tee "$dev/$tag.out"
+        grep -q ": rc 0," "$dev/$tag.out" && touch "$dev/$tag.done"
+      done ;;
     learnerprof)
       echo "== learner + profile"; timeout 240 python -m experiments.bench learner --agents s2p,drqv2 \
         --conv_dtype float32,bfloat16 --profile /tmp/prof 2>&1 | grep -v warp
