@@ -58,6 +58,10 @@ class EnvFns:
     # final state (mean over eval envs, as eval_<name>); a "stage" entry also
     # gives eval_max_stage, the highest stage an episode reached.
     diagnostics: Callable | None = None
+    # Optional names of the values of diagnostics' "stage" (0, 1, ...): evaluation also
+    # reports eval_end_<name>, the fraction of episodes whose final stage is that one
+    # (with the peg-in-hole stages, eval_end_insert counts pegs left in the hole).
+    stage_names: tuple = ()
     # Resets that follow training progress (a curriculum, e.g. of domain randomisation):
     # True calls reset(rng, frames) and auto_reset(state, frames) with the nominal
     # training frames so far (int32 scalar, the same for every env and seed: 0 at init,
@@ -322,6 +326,8 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
                **{f"eval_action_sat_{i}": act_sat[i] / jnp.maximum(n, 1.0) for i in range(len(zero_a))}}
         if "stage" in final:
             out["eval_max_stage"] = jnp.mean(top)
+            for i, name in enumerate(env.stage_names):
+                out[f"eval_end_{name}"] = jnp.mean(final["stage"] == i)
         return out, video
 
     @jax.jit

@@ -316,13 +316,15 @@ def test_eval_reports_final_state_diagnostics_and_max_stage():
     """eval_<k> is the mean of the diagnostic over the final states; eval_max_stage the
     per-episode maximum of 'stage' over time (here 'stage' is 1 only after the first decision)."""
     env = dataclasses.replace(ENV, diagnostics=lambda s: {
-        "stage": (s.toy.t == 1).astype(jnp.float32), "decisions": s.toy.t.astype(jnp.float32)})
+        "stage": (s.toy.t == 1).astype(jnp.float32), "decisions": s.toy.t.astype(jnp.float32)},
+        stage_names=("low", "high"))
     cfg = dataclasses.replace(TCFG, num_seeds=1)
     init, _, evaluate = train.make_train(env, common, SPEC, cfg)
     st = jax.jit(init)(train.seed_keys(0, 1))
     m, video = evaluate(st.seeds.agent, train.eval_keys(0, 1, 0))
     m = {k: float(np.asarray(v)[0]) for k, v in m.items()}
     assert m["eval_max_stage"] == 1.0 and m["eval_stage"] == 0.0
+    assert m["eval_end_low"] == 1.0 and m["eval_end_high"] == 0.0    # fractions by final stage
     assert 1.0 <= m["eval_decisions"] <= CFG.decisions
     for i in range(5):                                       # S2P: (x, y, z, r) + (z)
         assert 0.0 <= m[f"eval_action_sat_{i}"] <= 1.0 and 0.0 <= m[f"eval_action_abs_{i}"] <= 1.0

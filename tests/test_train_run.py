@@ -59,6 +59,9 @@ def test_outputs(runs):
     # eval diagnostics of the final states: the stage reached, distance and angle to the hole
     last = lines[-1]
     assert 0 <= last["eval_stage"] <= last["eval_max_stage"] <= 3
+    # the fractions of episodes by final stage add up to 1 and give the mean stage
+    ends = [last[f"eval_end_{n}"] for n in ("reach", "align", "insert", "complete")]
+    assert abs(sum(ends) - 1) < 1e-6 and abs(sum(i * f for i, f in enumerate(ends)) - last["eval_stage"]) < 1e-5
     assert 0 < last["eval_tip_to_hole_mm"] < 200 and 0 <= last["eval_orientation_err_deg"] < 60
     # the tip's distance to the hole axis and to the bottom centre (25 mm below the top centre)
     lateral, top, bottom = last["eval_lateral_mm"], last["eval_tip_to_hole_mm"], last["eval_tip_to_bottom_mm"]
