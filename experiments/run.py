@@ -398,7 +398,7 @@ def build(cfg: RunConfig) -> Built:
                                 "tip_to_bottom_mm": 1e3 * st.env.metrics["ds2"],
                                 "lateral_mm": 1e3 * st.env.metrics["lateral"],
                                 "orientation_err_deg": jnp.degrees(st.env.metrics["orientation_error"])},
-        stage_names=env_lib.STAGE_NAMES,
+        stage_names=env_lib.STAGES,
         reset_takes_frames=cfg.domain_randomization, eval_reset=eval_reset)
     spec = _spec(cfg, scheme)
     fpd = scheme.env_steps_per_decision

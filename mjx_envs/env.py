@@ -29,10 +29,8 @@ NOMINAL_QPOS = (0.0, 0.73959, 0.0, -1.48741, 0.0, 0.91459, -1.5708)
 
 # Force-penalty weights of the paper (positive magnitudes, SPEC.md section 4).
 FORCE_PENALTY_WEIGHTS = {"x_shape": 0.8, "v_shape": 0.5}
-# The reward's stages (SPEC.md s4), in the order of PegInHole.stage's index.
-STAGE_NAMES = ("reach", "align", "insert", "complete")
 INSERTION_WEIGHTS = {"rj45": 70.0}
-STAGES = ("reaching", "alignment", "insertion", "completion")
+STAGES = ("reaching", "alignment", "insertion", "completion")   # the reward's stages, PegInHole.stage's index
 
 
 @dataclasses.dataclass(frozen=True)
@@ -356,7 +354,7 @@ class PegInHole:
         return stage_rewards, active
 
     def stage(self, data: mjx.Data) -> jax.Array:
-        """Index of the highest active reward stage, into STAGE_NAMES."""
+        """Index of the highest active reward stage, into STAGES."""
         _, active = self._stages(*self.pose_errors(data))
         return jnp.max(jnp.where(active, jnp.arange(4), 0))
 

@@ -60,7 +60,7 @@ class EnvFns:
     diagnostics: Callable | None = None
     # Optional names of the values of diagnostics' "stage" (0, 1, ...): evaluation also
     # reports eval_end_<name>, the fraction of episodes whose final stage is that one
-    # (with the peg-in-hole stages, eval_end_insert counts pegs left in the hole).
+    # (with the peg-in-hole stages, eval_end_insertion counts pegs left in the hole).
     stage_names: tuple = ()
     # Resets that follow training progress (a curriculum, e.g. of domain randomisation):
     # True calls reset(rng, frames) and auto_reset(state, frames) with the nominal

@@ -60,7 +60,7 @@ def test_outputs(runs):
     last = lines[-1]
     assert 0 <= last["eval_stage"] <= last["eval_max_stage"] <= 3
     # the fractions of episodes by final stage add up to 1 and give the mean stage
-    ends = [last[f"eval_end_{n}"] for n in ("reach", "align", "insert", "complete")]
+    ends = [last[f"eval_end_{n}"] for n in ("reaching", "alignment", "insertion", "completion")]
     assert abs(sum(ends) - 1) < 1e-6 and abs(sum(i * f for i, f in enumerate(ends)) - last["eval_stage"]) < 1e-5
     assert 0 < last["eval_tip_to_hole_mm"] < 200 and 0 <= last["eval_orientation_err_deg"] < 60
     # the tip's distance to the hole axis and to the bottom centre (25 mm below the top centre)

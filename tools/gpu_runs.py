@@ -251,7 +251,7 @@ def _print_curve(path: str) -> None:
     pts = [f"{f / 1000:.1f}K:{sum(v) / len(v):.2f}" for f, v in sorted(by_frames.items())]
     print("   eval success (mean over seeds): " + " ".join(pts))
     if last:
-        keys = ("frames", "wall_seconds", "eval_return", "eval_max_stage", "eval_end_insert", "eval_tip_to_hole_mm",
+        keys = ("frames", "wall_seconds", "eval_return", "eval_max_stage", "eval_end_insertion", "eval_tip_to_hole_mm",
                 "eval_lateral_mm", "eval_tip_to_bottom_mm", "eval_orientation_err_deg", "eval_action_abs_3", "eval_action_sat_3")
         print("   last eval: " + ", ".join(f"{k}={last[k]:.4g}" for k in keys if last.get(k) is not None))
 
