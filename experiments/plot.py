@@ -110,11 +110,12 @@ def table(run_dirs, metric: str = "eval_success") -> str:
         out += [f"{task}:", "", "| frames | " + " | ".join(
             f"{l} ({'/'.join(f's{s}' for s in sorted(groups[task][l]))}) | mean +- std" for l in labels) + " |",
                 "|---:|" + "---|---:|" * len(labels)]
+        by_seed = {l: [dict(zip(x.tolist(), y.tolist())) for _, (x, y) in sorted(groups[task][l].items())]
+                   for l in labels}                       # label -> per seed {frames: value}
         for f in frames:
             cells = []
             for l in labels:
-                vals = [dict(zip(*map(np.ndarray.tolist, groups[task][l][s]))).get(f)
-                        for s in sorted(groups[task][l])]
+                vals = [seed.get(f) for seed in by_seed[l]]
                 got = [v for v in vals if v is not None]
                 cells.append(" / ".join("-" if v is None else f"{v:.2f}" for v in vals))
                 cells.append("-" if not got else f"{np.mean(got):.2f} +- {np.std(got):.2f}"
@@ -144,7 +145,7 @@ def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_succe
     tasks = sorted(groups)
     cols = min(5, len(tasks))
     rows = math.ceil(len(tasks) / cols)
-    longest = max(len(legend_label(l, {"": {l: 10}})) for g in groups.values() for l in g)
+    longest = max(len(l) + len(" (n=10)") for g in groups.values() for l in g)
     width = max(3.2 * cols, longest / 12, len(title or "") / 10)  # room for one legend column
     fig, axes = plt.subplots(rows, cols, figsize=(width, 2.6 * rows), squeeze=False)
     styles = line_styles(methods)

@@ -10,6 +10,11 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
   --target /tmp/site .whl/*.whl && export PYTHONPATH=/tmp/site:$PWD || exit 1
 out=${OUT:-/tmp/out}; mkdir -p "$out"
 sections=${*:-oracle learner train}
+run1() {  # run1 METHOD SEED TAG END: a 1-seed run on RUN_TASK with RUN_ARGS, stopped at END s of this script
+  python tools/gpu_runs.py --out "$out" --tag "$3" --commit "${COMMIT:-unknown}" --root "$PWD/runs/device" --resume \
+    --timeout $(($4 - SECONDS)) --grace 25 -- \
+    "--task=${RUN_TASK:-x_shape} --method=$1 --seed=$2 --eval_every=5000 ${RUN_ARGS:---reach_orientation_scale=2}"
+}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 for s in $sections; do
   case $s in
@@ -67,9 +72,8 @@ for s in $sections; do
       timeout $((${CONVS_END:-300} + 220 - SECONDS)) python -m experiments.bench learner --agents s2p --num_seeds 1,3,5 \
         --seed_updates vmap --conv_impl im2col --no_flops --json "$out/im2col_seeds.json" 2>&1 | grep -v warp ;;
     one)  # issue 6: one complete 1-seed run per call (RUN_TASK, RUN_METHOD, RUN_SEED; k = 2 unless RUN_ARGS says otherwise)
-      echo "== one run"; python tools/gpu_runs.py --out "$out" --tag "one_${RUN_TASK:-x_shape}_${RUN_METHOD:-s2p_drqv2}_s${RUN_SEED:-0}" \
-        --commit "${COMMIT:-unknown}" --root "$PWD/runs/device" --resume --timeout $((${ONE_END:-560} - SECONDS)) --grace 25 -- \
-        "--task=${RUN_TASK:-x_shape} --method=${RUN_METHOD:-s2p_drqv2} --seed=${RUN_SEED:-0} --eval_every=5000 ${RUN_ARGS:---reach_orientation_scale=2}" ;;
+      echo "== one run"; run1 "${RUN_METHOD:-s2p_drqv2}" "${RUN_SEED:-0}" \
+        "one_${RUN_TASK:-x_shape}_${RUN_METHOD:-s2p_drqv2}_s${RUN_SEED:-0}" "${ONE_END:-560}" ;;
     queue)  # issue 6: 1-seed runs one after another (RUN_QUEUE="s2p_drqv2:0 drqv2:0 ..." on RUN_TASK with RUN_ARGS),
       # each in what is left of QUEUE_END s; finished runs are skipped and cut ones resumed when the warm
       # machine is called again; none starts with less than QUEUE_MIN s left (it would only compile)
@@ -79,10 +83,7 @@ for s in $sections; do
         if [ -e "$dev/$tag.done" ]; then echo "== $tag: done in an earlier call"; continue; fi
         left=$((${QUEUE_END:-555} - SECONDS))
         if [ "$left" -lt "${QUEUE_MIN:-150}" ]; then echo "== $tag: not started, ${left} s left"; continue; fi
-        python tools/gpu_runs.py --out "$out" --tag "$tag" --commit "${COMMIT:-unknown}" --root "$dev" --resume \
-          --timeout $((left - 30)) --grace 25 -- \
-          "--task=${RUN_TASK:-x_shape} --method=$m --seed=$sd --eval_every=5000 ${RUN_ARGS:---reach_orientation_scale=2}" \
-          | tee "$dev/$tag.out"
+        run1 "$m" "$sd" "$tag" $((${QUEUE_END:-555} - 30)) | tee "$dev/$tag.out"
         grep -q ": rc 0," "$dev/$tag.out" && touch "$dev/$tag.done"
       done ;;
     learnerprof)
