@@ -3,8 +3,7 @@
 # parallel), then the timing benchmarks one at a time. Usage on the device:
 #   bash tools/gpu_session.sh [sections...]   (default: oracle learner train)
 # sections: oracle learner variants convs one queue learnerprof quick control seedpick seedprof pair train seeds sweep
-# Wheels (once per checkout, carry [".whl"]): ../shared/tools/device-wheels shapely==2.1.2
-# (the script's default list lacks shapely, which mjx_envs/shapes.py needs).
+# Wheels, once per checkout: bash tools/device_wheels.sh (then carry [".whl"]).
 # (seedpick before pair or seeds: they run their seeds in the learner mode it found fastest;
 #  without it pair uses --seed_updates=auto, i.e. map on one GPU)
 set -u
