@@ -80,7 +80,8 @@ for s in $sections; do
       # machine is called again; none starts with less than QUEUE_MIN s left (it would only compile)
       dev="$PWD/runs/device"; mkdir -p "$dev"
       for item in ${RUN_QUEUE:-s2p_drqv2:0 drqv2:0}; do
-        m=${item%%:*}; sd=${item##*:}; tag="q_${RUN_TASK:-x_shape}_${m}_s${sd}"
+        m=${item%%:*}; sd=${item##*:}  # the tag names the args too: a warm machine's .done of other args is no match
+        tag="q_${RUN_TASK:-x_shape}_${m}_s${sd}_$(printf %s "${RUN_ARGS:-}" | md5sum | cut -c1-6)"
         if [ -e "$dev/$tag.done" ]; then echo "== $tag: done in an earlier call"; continue; fi
         left=$((${QUEUE_END:-555} - SECONDS))
         if [ "$left" -lt "${QUEUE_MIN:-150}" ]; then echo "== $tag: not started, ${left} s left"; continue; fi
