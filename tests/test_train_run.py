@@ -197,6 +197,23 @@ def test_sigterm_checkpoints_then_resume_matches(runs, tmp_path):
     assert _stable(_lines(d)) == _stable(_lines(runs["full"]))
 
 
+def test_a_stop_signal_during_the_last_chunk_completes_the_run(runs, tmp_path, monkeypatch, capsys):
+    """A SIGTERM that lands in the last chunk leaves nothing to resume: exit 0, the full metrics
+    (a device call's deadline used to mark such a finished run as cut, rc 143)."""
+    import signal
+    d = tmp_path / "last"
+    run.main(TINY + [f"--logdir={d}", "--stop_after_chunks=3"])          # 3 of 4 chunks
+    capsys.readouterr()
+
+    def signalled(stop):                     # as if SIGTERM arrived while the chunk ran
+        stop.signum = signal.SIGTERM
+        return stop
+    monkeypatch.setattr(run._Stop, "__enter__", signalled)
+    assert run.main(["--resume", f"--logdir={d}", "--no_progress"]) == str(d)
+    assert "the run is complete (4 chunks)" in capsys.readouterr().err
+    assert _stable(_lines(d)) == _stable(_lines(runs["full"]))
+
+
 def test_resume_of_a_run_saved_before_augment_at_gather_keeps_unpadded_frames(tmp_path):
     """A config.json without the field (older runs) resumes with the replay layout it was saved with."""
     cfg, _ = run.resolve(TINY + [f"--logdir={tmp_path}/new"])
