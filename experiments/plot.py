@@ -5,7 +5,7 @@
 
 Each RUN_DIR is an experiments.run directory (config.json + metrics.jsonl);
 runs of the same task and method (e.g. separate seed runs) are pooled. The
-gray dashed line marks mid-training, where the paper quotes its gaps.
+gray dashed line marks mid-training, 30K of the paper's 60K frames, where it quotes its gaps.
 """
 from __future__ import annotations
 
@@ -26,6 +26,13 @@ COLORS = {"s2p_drqv2": "tab:red", "drqv2": "tab:blue", "s2p_sac": "tab:green", "
 
 
 METRICS = {"eval_success": "success rate (%)", "eval_return": "eval return"}
+
+
+def mid_training(last_frames: float) -> float:
+    """Where the gray line goes: half the paper's 60K budget (30K, where it quotes its gaps),
+    also for runs cut at 30K; half the data for runs shorter than that (smoke runs)."""
+    half = presets.DEFAULT["frames"] / 2
+    return half if last_frames >= half else last_frames / 2
 
 
 def load_run(run_dir: str, metric: str = "eval_success"):
@@ -165,7 +172,7 @@ def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_succe
             ax.fill_between(x / 1e3, k * lo, k * hi, color=c, alpha=0.2, lw=0)
             fmax = max(fmax, x.max())
         if fmax:
-            ax.axvline(fmax / 2e3, color="gray", ls="--", lw=1)
+            ax.axvline(mid_training(fmax) / 1e3, color="gray", ls="--", lw=1)
         ax.set_title(task.replace("_", "-"))
         if metric == "eval_success":
             ax.set_ylim(-2, 102)

@@ -17,13 +17,19 @@ def make_env(task="square", **overrides):
     return env_lib.PegInHole(env_lib.EnvConfig(task=task, **overrides))
 
 
+# Jitted, so that the persistent compilation cache keeps them: run op by op, the collision
+# pass alone recompiled hundreds of small programs on every test run (rj45: ~90 s).
+_solve_ik = jax.jit(osc.solve_ik, static_argnames=("site", "body", "iterations"))
+_forward = jax.jit(mjx.forward)
+
+
 def place(env, tip_offset, yaw=0.0):
     """mjx.Data with the peg tip at hole_top + tip_offset (kinematic, via IK)."""
     d = mjx.make_data(env.mjx_model).replace(qpos=jnp.asarray(env_lib.NOMINAL_QPOS))
     target = jnp.asarray(env.hole_top) + jnp.asarray(tip_offset, jnp.float32)
-    qpos = osc.solve_ik(env.mjx_model, d, env.scene.tip_site, env.scene.peg_body, target,
-                        osc.yaw_rotation(jnp.float32(yaw)), iterations=40)
-    d = mjx.forward(env.mjx_model, d.replace(qpos=qpos))
+    qpos = _solve_ik(env.mjx_model, d, env.scene.tip_site, env.scene.peg_body, target,
+                     osc.yaw_rotation(jnp.float32(yaw)), iterations=40)
+    d = _forward(env.mjx_model, d.replace(qpos=qpos))
     np.testing.assert_allclose(d.site_xpos[env.scene.tip_site], target, atol=1e-5)
     return d
 

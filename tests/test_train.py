@@ -263,6 +263,9 @@ def test_plot_pools_seeds_per_task_and_method(tmp_path):
     rows = plot.table([str(cut), str(tmp_path / "square_drqv2")]).splitlines()
     assert "| 40.0K | 0.67 / 0.72 / 0.77 | 0.72 +- 0.04 | 1.00 / 1.00 / - | 1.00 +- 0.00 (n=2) |" in rows
     assert "| 60.0K | 1.00 / 1.00 / 1.00 | 1.00 +- 0.00 | - / - / - | - |" in rows
+    # the mid-training line: 30K of the paper's 60K, also for runs cut at 30K; half a short run
+    assert plot.mid_training(61_440) == plot.mid_training(30_720) == 30_000
+    assert plot.mid_training(800) == 400
     # one method's paper config is solid and its deviations get distinct styles
     styles = plot.line_styles({"S2P": ("s2p_drqv2", False), "S2P, k=2": ("s2p_drqv2", True),
                                "S2P, k=2, eps": ("s2p_drqv2", True), "DrQ, k=2": ("drqv2", True)})
