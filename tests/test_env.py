@@ -17,8 +17,9 @@ def make_env(task="square", **overrides):
     return env_lib.PegInHole(env_lib.EnvConfig(task=task, **overrides))
 
 
-# Jitted, so that the persistent compilation cache keeps them: run op by op, the collision
-# pass alone recompiled hundreds of small programs on every test run (rj45: ~90 s).
+# Jitted, so that the persistent compilation cache keeps them: run op by op, MJX's small ops
+# compile anew on every test run, each under the cache's 1 s threshold (rj45 test: 91 s warm
+# op by op, 12 s jitted).
 _solve_ik = jax.jit(osc.solve_ik, static_argnames=("site", "body", "iterations"))
 _forward = jax.jit(mjx.forward)
 
