@@ -672,11 +672,12 @@ def main(argv=None) -> str:
     ckpt.close()
     if tb is not None:
         tb.close()
-    if stop.signum is not None and chunk < n_chunks:
-        print(f"stopped by signal {stop.signum} after chunk {chunk}; resume with "
-              f"--resume --logdir={run_dir}", file=sys.stderr)
-        raise SystemExit(128 + stop.signum)
-    if stop.signum is not None:     # it came during the last chunk: nothing is left to resume
+    if stop.signum is not None:
+        if chunk < n_chunks:
+            print(f"stopped by signal {stop.signum} after chunk {chunk}; resume with "
+                  f"--resume --logdir={run_dir}", file=sys.stderr)
+            raise SystemExit(128 + stop.signum)
+        # it came during the last chunk: nothing is left to resume
         print(f"signal {stop.signum} came during the last chunk; the run is complete "
               f"({chunk} chunks)", file=sys.stderr)
     return run_dir

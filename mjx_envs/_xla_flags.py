@@ -27,10 +27,14 @@ def ensure_cpu_flags() -> None:
         os.environ["XLA_FLAGS"] = (flags + " " + _FLAG).strip()
 
 
-def set_mujoco_gl_default() -> None:
-    """Headless MuJoCo rendering: OSMesa where its library exists (CPU machines)."""
+def set_mujoco_gl_default(headless: bool = False) -> None:
+    """Headless MuJoCo rendering: OSMesa where its library exists (CPU machines).
+
+    `headless` picks OSMesa even without the library (the tests): a missing one then fails
+    as an error a test can report, where GLFW on a machine with no display aborts the process.
+    """
     import ctypes.util
-    if "MUJOCO_GL" not in os.environ and ctypes.util.find_library("OSMesa"):
+    if "MUJOCO_GL" not in os.environ and (headless or ctypes.util.find_library("OSMesa")):
         os.environ["MUJOCO_GL"] = "osmesa"
         os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 

@@ -2,14 +2,11 @@
 
 Other test modules may append fixtures below; keep this header first.
 """
-import os
+from mjx_envs import _xla_flags  # sets XLA_FLAGS before jax is imported
 
-# MuJoCo's reference renderer runs headless on OSMesa, as in tools/test.sh; without this a bare
-# `pytest` picks GLFW, which aborts the whole process (not a test) on a machine with no display.
-os.environ.setdefault("MUJOCO_GL", "osmesa")
-os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
-
-import mjx_envs  # noqa: E402,F401  (sets XLA_FLAGS before jax is imported)
+# MuJoCo's reference renderer runs headless on OSMesa; without this a bare `pytest` picks GLFW,
+# which aborts the whole process (not a test) on a machine with no display.
+_xla_flags.set_mujoco_gl_default(headless=True)
 
 from experiments import compile_cache
 

@@ -1,8 +1,6 @@
 """Tests of the pure-JAX renderer (CPU, small images)."""
 import os
 
-from mjx_envs import _xla_flags; _xla_flags.set_mujoco_gl_default()  # noqa: E402,E702
-
 import mjx_envs  # noqa: E402,F401  (XLA flags before jax)
 
 import dataclasses  # noqa: E402

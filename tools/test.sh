@@ -8,7 +8,7 @@ if ! ldconfig -p 2>/dev/null | grep -q libOSMesa; then
     || echo "warning: could not install libosmesa6; render-agreement tests will fail" >&2
 fi
 python -m pip install -q -e ".[test,notebooks]"
-export MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa
+# tests/conftest.py selects OSMesa (MUJOCO_GL, PYOPENGL_PLATFORM) for every pytest run.
 set +e
 python -m pytest "$@"
 rc=$?
