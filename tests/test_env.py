@@ -154,6 +154,32 @@ def test_reset_ranges():
     assert not np.any(np.asarray(states.metrics["success"]))
 
 
+def test_yaw_at_its_limit_moves_only_back():
+    """At yaw_limit, a yaw action of the limit's sign changes nothing and the opposite sign
+    turns back by yaw_action_scale per unit: the trap of docs/learning.md, "Issue 6"."""
+    env = make_env()
+    cfg = env.config
+    step = jax.jit(env.step)
+
+    def yaw_of(state):
+        rot = state.data.xmat[env.scene.peg_body]
+        return float(jnp.arctan2(rot[1, 0], rot[0, 0]))
+
+    start = jax.jit(env.state_at)(jnp.array([0.0, 0.0, cfg.nominal_tip_height]), jnp.float32(cfg.yaw_limit))
+    assert abs(yaw_of(start) - cfg.yaw_limit) < 1e-3
+    for a_yaw in (1.0, 0.7):
+        state = start
+        for _ in range(3):
+            state = step(state, jnp.array([0.0, 0.0, 0.0, a_yaw]))
+            assert float(state.info["target_yaw"]) == pytest.approx(cfg.yaw_limit, abs=1e-6)
+        assert abs(yaw_of(state) - cfg.yaw_limit) < 5e-3, a_yaw
+    back = step(start, jnp.array([0.0, 0.0, 0.0, -1.0]))
+    assert float(back.info["target_yaw"]) == pytest.approx(yaw_of(start) - cfg.yaw_action_scale, abs=1e-5)
+    for _ in range(3):
+        back = step(back, jnp.array([0.0, 0.0, 0.0, -1.0]))
+    assert yaw_of(back) < cfg.yaw_limit - cfg.yaw_action_scale  # the OSC lags its target a little
+
+
 def test_nan_state_is_guarded_and_resets():
     env = make_env()
     senv = wrappers.SchemeEnv(env, wrappers.make_scheme("single"))
