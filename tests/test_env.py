@@ -24,6 +24,12 @@ _solve_ik = jax.jit(osc.solve_ik, static_argnames=("site", "body", "iterations")
 _forward = jax.jit(mjx.forward)
 
 
+@functools.lru_cache(maxsize=None)
+def jitted_step(env):
+    """One jitted `env.step` per env, so the tests that step the same env compile it once."""
+    return jax.jit(env.step)
+
+
 def place(env, tip_offset, yaw=0.0):
     """mjx.Data with the peg tip at hole_top + tip_offset (kinematic, via IK)."""
     d = mjx.make_data(env.mjx_model).replace(qpos=jnp.asarray(env_lib.NOMINAL_QPOS))
@@ -159,7 +165,7 @@ def test_yaw_at_its_limit_moves_only_back():
     turns back by yaw_action_scale per unit: the trap of docs/learning.md, "Issue 6"."""
     env = make_env()
     cfg = env.config
-    step = jax.jit(env.step)
+    step = jitted_step(env)
 
     def yaw_of(state):
         rot = state.data.xmat[env.scene.peg_body]
@@ -200,7 +206,7 @@ def _settle_on_surface_mjx(env, lateral, steps):
     state = env.reset(jax.random.PRNGKey(0))
     d = place(env, (lateral, 0.0, 0.004))
     state = state.replace(data=d)
-    step = jax.jit(env.step)
+    step = jitted_step(env)
     for _ in range(steps):
         state = step(state, jnp.array([0.0, 0.0, -1.0, 0.0]))
     return state
