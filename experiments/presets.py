@@ -16,7 +16,7 @@ DEFAULT = dict(frames=60_000, num_envs=64, num_seeds=1, utd=2, batch_size=256, i
                action_repeat=None,
                eval_every=2_500, eval_episodes=10,
                checkpoint_every=10_000, log_every=2_560, warmup_frames=4_000,
-               num_expl_frames=4_000, max_episode_steps=200, channels=(32, 64, 128, 256),
+               num_expl_steps=2_000, stddev_schedule_unit="decisions", max_episode_steps=200, channels=(32, 64, 128, 256),
                feature_dim=64, hidden_dims=(1024, 1024), conv_impl="xla", videos=4,
                seed_updates="auto",   # experiments.run.resolve_seed_updates
                # Curriculum domain randomisation (docs/env.md): off unless asked for (preset
@@ -32,7 +32,7 @@ PRESETS: dict[str, dict] = {
     # images and networks, 2 envs, short episodes, a few thousand frames.
     "smoke": dict(frames=4_000, num_envs=2, utd=2, batch_size=16, image_size=24, eval_every=1_000,
                   eval_episodes=4, checkpoint_every=2_000, log_every=200, warmup_frames=400,
-                  num_expl_frames=400, max_episode_steps=40, channels=(8, 16), feature_dim=16,
+                  num_expl_steps=200, max_episode_steps=40, channels=(8, 16), feature_dim=16,
                   hidden_dims=(32,), conv_impl="im2col", videos=3,
                   dr_ramp_frames=2_000),   # with --domain_randomization: full strength at half the budget
     # The paper's config plus the yaw-shaping deviation that made trapezoid and

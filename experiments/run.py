@@ -80,7 +80,8 @@ class RunConfig:
     checkpoint_every: int = 10_000
     log_every: int = 2_560
     warmup_frames: int = 4_000
-    num_expl_frames: int = 4_000
+    num_expl_steps: int = 2_000
+    stddev_schedule_unit: str = "decisions"
     max_episode_steps: int = 200
     image_size: int = 96
     channels: tuple = (32, 64, 128, 256)
@@ -131,7 +132,11 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "checkpoint_every": (int, "env frames between checkpoints (also at the end and on SIGINT/SIGTERM)"),
     "log_every": (int, "env frames per compiled chunk = per metrics line"),
     "warmup_frames": (int, "frames before the first update (DrQ-v2 num_seed_frames)"),
-    "num_expl_frames": (int, "frames of uniform random actions at the start"),
+    "num_expl_steps": (int, "agent steps (decisions summed over envs; DrQ-v2's num_expl_steps) of uniform "
+                       "random actions at the start"),
+    "stddev_schedule_unit": (str, "what the exploration schedule linear(1.0, 0.1, 30000) counts: decisions "
+                             "(agent steps, DrQ-v2's code) or frames (env frames: sigma reaches 0.1 at 30K "
+                             "frames; deviation option, the reading of runs before this option)"),
     "max_episode_steps": (int, "env steps per episode"),
     "image_size": (int, "wrist-camera image side in pixels"),
     "feature_dim": (int, "actor/critic trunk width"),
@@ -264,6 +269,11 @@ def _load_config(logdir: str) -> dict:
     # runs saved before the field existed stored unpadded replay frames
     saved.setdefault("augment_at_gather", False)
     saved.setdefault("complete_dist_mm", 1.0)   # runs saved before the option: the paper's eps_f
+    # runs saved before the schedule counted agent steps: frames, and their uniform phase in
+    # frames (every such run had 2-frame decisions)
+    saved.setdefault("stddev_schedule_unit", "frames")
+    if "num_expl_frames" in saved:
+        saved.setdefault("num_expl_steps", saved.pop("num_expl_frames") // 2)
     return saved
 
 
@@ -274,12 +284,13 @@ def _validate(cfg: RunConfig) -> None:
     for name in ("frames", "num_seeds", "utd", "batch_size", "eval_every", "eval_episodes",
                  "checkpoint_every", "log_every", "max_episode_steps", "feature_dim"):
         validate.positive_int(name, getattr(cfg, name))
-    for name in ("warmup_frames", "num_expl_frames", "videos", "dr_start_frames", "dr_ramp_frames"):
+    for name in ("warmup_frames", "num_expl_steps", "videos", "dr_start_frames", "dr_ramp_frames"):
         validate.nonnegative_int(name, getattr(cfg, name))
     validate.num_envs(cfg.num_envs, 1 if ndev == 1 or cfg.num_seeds % ndev == 0 else ndev)
     validate.nonnegative_float("reach_orientation_scale", cfg.reach_orientation_scale)
     validate.float_range("complete_dist_mm", cfg.complete_dist_mm, 0.1, 10.0)
     validate.choice("conv_impl", cfg.conv_impl, CONV_IMPLS)
+    validate.choice("stddev_schedule_unit", cfg.stddev_schedule_unit, STDDEV_SCHEDULE_UNITS)
     validate.choice("seed_updates", cfg.seed_updates, train.SEED_UPDATES)
     if cfg.seed_updates == "map" and ndev > 1:
         raise validate.UsageError(f"--seed_updates=map runs seeds one after another on one device; "
@@ -313,13 +324,21 @@ def _scheme(cfg: RunConfig):
                                 action_repeat=cfg.action_repeat)
 
 
+STDDEV_SCHEDULE_UNITS = ("decisions", "frames")
+
+
 def _agent_config(cfg: RunConfig):
+    """The agent's config. The agents count agent steps; --stddev_schedule_unit=frames gives the
+    schedule's 30000 in env frames as its duration in agent steps (30000 / frames per decision)."""
     from s2p_jax.agents.common import DrQV2Config
-    return DrQV2Config(batch_size=cfg.batch_size, utd=cfg.utd, channels=tuple(cfg.channels),
+    init, final, duration = DrQV2Config.stddev_schedule
+    if cfg.stddev_schedule_unit == "frames":
+        duration = duration / _scheme(cfg).env_steps_per_decision
+    return DrQV2Config(stddev_schedule=(init, final, duration), batch_size=cfg.batch_size, utd=cfg.utd, channels=tuple(cfg.channels),
                        feature_dim=cfg.feature_dim, hidden_dims=tuple(cfg.hidden_dims),
                        conv_impl=cfg.conv_impl, conv_dtype=cfg.conv_dtype,
                        augment_at_gather=cfg.augment_at_gather,
-                       num_expl_frames=cfg.num_expl_frames)
+                       num_expl_steps=cfg.num_expl_steps)
 
 
 def _spec(cfg: RunConfig, scheme):

@@ -19,8 +19,9 @@ The env side is a protocol, not an import (s2p_jax knows nothing of MuJoCo):
 `mjx_envs.wrappers.SchemeEnv`'s state; `experiments.run` wires it up.
 
 Readings (docs/training.md): `frames` in the state is the count of env steps
-actually executed, summed over a seed's envs; it is the agents' `step` (the
-noise schedule and the uniform-action phase). The budget, the logs and the
+actually executed, summed over a seed's envs. The agents' `step` (the noise
+schedule and the uniform-action phase) is DrQ-v2's `global_step`, agent steps:
+`frames // frames_per_decision`, decisions summed over envs. The budget, the logs and the
 eval / checkpoint schedule count *nominal* frames, `iteration * num_envs *
 frames_per_decision`, the same for every seed. Updates start once the nominal
 frames reach `warmup_frames` (DrQ-v2's num_seed_frames).
@@ -110,7 +111,7 @@ class SeedState:
     replay: replay_lib.ReplayState
     env: Any                 # env states, leading num_envs axis
     rng: jax.Array
-    frames: jax.Array        # () int32, env steps executed (the agents' `step`)
+    frames: jax.Array        # () int32, env steps executed (// frames_per_decision: the agents' `step`)
     ep_return: jax.Array     # (num_envs,) running return of each env's episode
 
 
@@ -158,6 +159,10 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
         v_eval_reset = lambda keys: v_reset(keys, jnp.zeros((), jnp.int32))   # noqa: E731
     v_success = jax.vmap(env.success)
     a_max = max(env.action_dims)
+
+    def agent_step(frames):
+        """DrQ-v2's global_step: decisions summed over envs (frames are env steps)."""
+        return frames // env.frames_per_decision
 
     def _switch_step(state, stream, action):
         branches = [lambda st, a, s=s: env.step_stream(st, s, a[:env.action_dims[s]]) for s in range(f)]
@@ -211,7 +216,7 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
         rng, k_act, k_upd = jax.random.split(s.rng, 3)
         start = s.env
         last = start.done                     # already done: store the terminal obs, then reset
-        act = lambda stream, obs, key: agent.act(s.agent, obs, stream, key, s.frames, True)
+        act = lambda stream, obs, key: agent.act(s.agent, obs, stream, key, agent_step(s.frames), True)
         e, newest, acts, _ = play_streams(start, act, jax.random.split(k_act, f))
         action = jnp.concatenate([acts[i, :, :d] for i, d in enumerate(env.action_dims)], -1)
         ended = e.done & ~last
@@ -236,7 +241,7 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
         return s, k_upd, stats, last
 
     def update_seed(agent_state, replay, frames, key):
-        return agent.update_many(agent_state, replay, key, frames, config.updates_per_iter)
+        return agent.update_many(agent_state, replay, key, agent_step(frames), config.updates_per_iter)
 
     def update_seeds(seeds, keys):
         """The UTD updates of every seed; the replay goes in only (no copy of it comes out)."""

@@ -16,7 +16,7 @@ from s2p_jax.agents.common import DrQV2Config
 
 AGENT = DrQV2Config(batch_size=64, channels=(16, 32, 32), feature_dim=50, hidden_dims=(128, 128),
                     conv_impl="im2col", lr=3e-4, stddev_schedule=(1.0, 0.1, 8000.0),
-                    num_expl_frames=1000, aug_pad=2)
+                    num_expl_steps=1000, aug_pad=2)   # the toy loop passes env frames as `step`
 NUM_ENVS, CHUNK, UPDATES_PER_STEP, SEED_FRAMES = 8, 25, 8, 1000
 THRESHOLD, MAX_FRAMES = 0.75, 26_000
 

@@ -26,7 +26,7 @@ from experiments import run, serve
 from s2p_jax import checkpoint as ckpt_lib, train
 
 TINY = ["--preset=smoke", "--task=square", "--frames=160", "--log_every=40", "--warmup_frames=40",
-        "--num_expl_frames=40", "--eval_every=80", "--checkpoint_every=80", "--max_episode_steps=20",
+        "--num_expl_steps=20", "--eval_every=80", "--checkpoint_every=80", "--max_episode_steps=20",
         "--image_size=16", "--eval_episodes=2", "--num_envs=2", "--utd=2", "--batch_size=16",
         "--no_progress"]
 OBS = (3, 16, 16, 3)

@@ -22,7 +22,7 @@ from s2p_jax.agents import common, drqv2, s2p_drqv2
 
 CFG = T.ToyConfig(res=16, decisions=6)
 AGENT = common.DrQV2Config(batch_size=8, channels=(8, 8), feature_dim=8, hidden_dims=(16,),
-                           conv_impl="im2col", num_expl_frames=40, aug_pad=1)
+                           conv_impl="im2col", num_expl_steps=20, aug_pad=1)
 
 
 @struct.dataclass
@@ -74,7 +74,7 @@ TCFG = train.TrainConfig(num_envs=2, num_seeds=2, chunk_iters=4, utd=1, warmup_f
 
 # tiny learner sizes for the other agents' train-loop tests (their own agent configs)
 TINY_AGENT = dict(batch_size=8, channels=(8, 8), feature_dim=8, hidden_dims=(16,), conv_impl="im2col",
-                  num_expl_frames=40, aug_pad=1)
+                  num_expl_steps=20, aug_pad=1)
 
 
 def vmapped_seeds_match_single(agent, spec, replay, step=10_000, num_updates=2):
@@ -333,3 +333,34 @@ def test_eval_reports_final_state_diagnostics_and_max_stage():
         assert 0.0 <= m[f"eval_action_sat_{i}"] <= 1.0 and 0.0 <= m[f"eval_action_abs_{i}"] <= 1.0
     assert "eval_action_abs_5" not in m
     assert video.shape[1] == 1 + 2 * ENV.decisions_per_episode
+
+
+def test_agent_step_counts_decisions():
+    """The agents' `step` is DrQ-v2's global_step: decisions summed over envs, i.e. executed
+    env frames // frames_per_decision (2 here), in act and in update_many alike."""
+    import types
+
+    def act(state, obs, stream, rng, step, explore):
+        # the step as the action, so the replay records what act saw
+        return jnp.full((obs.shape[0], SPEC.action_dims[stream]), step, jnp.float32)
+
+    def update_many(state, replay, rng, step, num_updates):
+        return state, {"step_seen": jnp.asarray(step, jnp.float32)}
+
+    rec = types.SimpleNamespace(init=common.init, act=act, update_many=update_many)
+    # one seed; warm-up 32 frames = 8 vector steps: only the 8th (last) one updates
+    tcfg = dataclasses.replace(TCFG, num_seeds=1, warmup_frames=32)
+    init, run_chunk, _ = train.make_train(ENV, rec, SPEC, tcfg)
+    st = jax.jit(init)(train.seed_keys(0, 1))
+    st, _ = run_chunk(st)
+    st, m = run_chunk(st)
+    rb = jax.tree.map(lambda x: np.asarray(x)[0], st.seeds.replay)
+    last = rb.last[:, :8]                                             # (N, 8 vector steps)
+    executed = 2 * (~last).sum(0)                                     # frames of each vector step
+    frames_before = np.concatenate([[0], np.cumsum(executed)[:-1]])
+    for e in range(last.shape[0]):
+        live = ~last[e]
+        np.testing.assert_array_equal(rb.action[e, :8, 0][live], (frames_before // 2)[live])
+    frames = int(np.asarray(m["env_frames"])[0])
+    assert frames == executed.sum() and frames > 16
+    assert float(np.asarray(m["step_seen"])[0]) == frames // 2

@@ -13,9 +13,10 @@ to the widest stream; padded inputs get zero gradient, so this is the same
 function as an unpadded head) and evaluated with one jax.vmap: for S2P the
 four Q heads are params of shape (2 streams, 2 heads, ...).
 
-`step` everywhere is the global count of ENV FRAMES (env steps summed over
-envs; one S2P decision or one DrQ-v2 AR-2 decision is 2 frames): the stddev
-schedule linear(1.0, 0.1, 30000) and the uniform-exploration phase count it.
+`step` everywhere is the global count of AGENT STEPS (decisions summed over
+envs), DrQ-v2's `global_step`: the stddev schedule linear(1.0, 0.1, 30000)
+and the uniform-exploration phase (`num_expl_steps`) count it. One S2P
+decision or one DrQ-v2 AR-2 decision is 2 env frames.
 """
 from __future__ import annotations
 
@@ -40,10 +41,10 @@ class DrQV2Config:
     batch_size: int = 256
     lr: float = 1e-4
     tau: float = 0.01                                   # Polyak rate of the target critic
-    stddev_schedule: tuple = (1.0, 0.1, 30000.0)        # linear(init, final, frames)
+    stddev_schedule: tuple = (1.0, 0.1, 30000.0)        # linear(init, final, agent steps)
     stddev_clips: tuple = (0.3, 0.3)                    # c per stream (c_loc, c_ins)
     utd: int = 2                                        # updates per collected transition
-    num_expl_frames: int = 4000                         # uniform actions first (DrQ-v2: 2000 steps x AR 2)
+    num_expl_steps: int = 2000                          # agent steps of uniform actions first (DrQ-v2's)
     aug_pad: int = 4
     channels: tuple = (32, 64, 128, 256)
     feature_dim: int = 64
@@ -109,7 +110,7 @@ def modules(spec: AgentSpec):
 
 
 def linear_schedule(sched: tuple, step) -> jnp.ndarray:
-    """DrQ-v2 `linear(init, final, duration)` evaluated at `step` frames."""
+    """DrQ-v2 `linear(init, final, duration)` evaluated at agent step `step`."""
     init, final, duration = sched
     mix = jnp.clip(jnp.asarray(step, jnp.float32) / duration, 0.0, 1.0)
     return (1.0 - mix) * init + mix * final
@@ -185,7 +186,7 @@ def act(state: AgentState, obs, stream: int, rng, step, explore):
     """Action of policy `stream` for a batch of one stream's obs (N, S, H, W, 3).
 
     Exploration as DrQ-v2's act: mean + N(0, sigma(step)^2) unclipped, clamped
-    to [-1, 1]; uniform in [-1, 1] while step < num_expl_frames. `explore`
+    to [-1, 1]; uniform in [-1, 1] while step < num_expl_steps. `explore`
     may be a Python or a traced bool.
     """
     spec, c = state.spec, state.spec.config
@@ -195,7 +196,7 @@ def act(state: AgentState, obs, stream: int, rng, step, explore):
     std = linear_schedule(c.stddev_schedule, step)
     noisy = jnp.clip(mu + std * jax.random.normal(k_n, mu.shape), -1.0, 1.0)
     uniform = jax.random.uniform(k_u, mu.shape, minval=-1.0, maxval=1.0)
-    noisy = jnp.where(jnp.asarray(step) < c.num_expl_frames, uniform, noisy)
+    noisy = jnp.where(jnp.asarray(step) < c.num_expl_steps, uniform, noisy)
     return jnp.where(jnp.asarray(explore), noisy, mu)
 
 

@@ -24,7 +24,7 @@ Hbar_p = -P; both temperatures start at 0.1 (the paper's table; MAPLE: 1).
 Everything else is S2P-SAC's (`sac.learn_step`): the encoder, the critic
 (+encoder) step, the replay, the augmentation, the UTD scan and the order of
 the steps. Acting: k and params sampled while exploring (uniform during the
-first `num_expl_frames`), argmax k and tanh(mean) of its network in
+first `num_expl_steps`), argmax k and tanh(mean) of its network in
 evaluation. docs/learner.md lists every reading.
 """
 from __future__ import annotations
@@ -128,7 +128,7 @@ def _q_min(spec: AgentSpec, critic_params, h, action):
 def act(state: SACState, obs, stream: int, rng, step, explore):
     """(N, K + P) env actions for (N, S, H, W, 3) obs (`stream` is 0): k ~ pi_s and
     params ~ pi_p(k) while exploring (uniform k and params during the first
-    num_expl_frames); argmax k and tanh(mean) of its network otherwise."""
+    num_expl_steps); argmax k and tanh(mean) of its network otherwise."""
     spec, c = state.spec, state.spec.config
     h = common.encode(spec, state.params["encoder"], obs)
     logits, mu, log_std = heads(spec, state.params["actor"], h)
@@ -139,7 +139,7 @@ def act(state: SACState, obs, stream: int, rng, step, explore):
     n, p = logits.shape[0], num_params(spec)
     uniform = env_action(spec, jax.random.randint(k_uc, (n,), 0, c.num_primitives),
                          jax.random.uniform(k_up, (n, p), minval=-1.0, maxval=1.0))
-    sample = jnp.where(jnp.asarray(step) < c.num_expl_frames, uniform, sample)
+    sample = jnp.where(jnp.asarray(step) < c.num_expl_steps, uniform, sample)
     k_eval = jnp.argmax(logits, axis=-1)
     greedy = env_action(spec, k_eval, _pick(jnp.tanh(mu), k_eval))
     return jnp.where(jnp.asarray(explore), sample, greedy)

@@ -15,7 +15,7 @@ Encoder, critics, replay, augmentation and the UTD scan are DrQ-v2's
 (`common`); the order is DrQ (SAC)'s and drqv2.py's: critic (+encoder) step,
 then the actor and temperature steps on the detached features with the
 updated critic, then Polyak. Acting: a sample of pi while exploring (uniform
-during the first `num_expl_frames`), tanh(mean) in evaluation.
+during the first `num_expl_steps`), tanh(mean) in evaluation.
 """
 from __future__ import annotations
 
@@ -106,14 +106,14 @@ def policy(spec: AgentSpec, actor_params, stream: int, h, rng):
 
 def act(state: SACState, obs, stream: int, rng, step, explore):
     """Action of policy `stream` for (N, S, H, W, 3) obs: a sample while exploring
-    (uniform during the first num_expl_frames), tanh(mean) otherwise."""
+    (uniform during the first num_expl_steps), tanh(mean) otherwise."""
     spec, c = state.spec, state.spec.config
     h = common.encode(spec, state.params["encoder"], obs)
     mu, log_std = actors(spec)[stream].apply({"params": state.params["actor"][stream]}, h)
     k_n, k_u = jax.random.split(rng)
     sample, _ = squashed_sample(mu, log_std, jax.random.normal(k_n, mu.shape))
     uniform = jax.random.uniform(k_u, mu.shape, minval=-1.0, maxval=1.0)
-    sample = jnp.where(jnp.asarray(step) < c.num_expl_frames, uniform, sample)
+    sample = jnp.where(jnp.asarray(step) < c.num_expl_steps, uniform, sample)
     return jnp.where(jnp.asarray(explore), sample, jnp.tanh(mu))
 
 
