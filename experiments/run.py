@@ -474,7 +474,30 @@ def precompile(b: Built, cfg: RunConfig) -> None:
                "run_chunk": b.run_chunk.lower(state)}
     with ThreadPoolExecutor(len(lowered)) as pool:
         futures = {k: pool.submit(low.compile) for k, low in lowered.items()}
+        _report_compile(futures)
         b.compiled.update({k: f.result() for k, f in futures.items()})
+
+
+# Cold compile of the three programs, measured (docs/benchmarks.md, "Start-up"): the README's
+# CPU command on 2 cores and the paper's config on an H100.
+_COLD_COMPILE = {"cpu": "about 3 minutes on 2 CPU cores", "gpu": "about 2 minutes"}
+
+
+def _report_compile(futures, every: float = 30.0) -> None:
+    """Say what the silent minutes are: the compile, its rough length, the cache; then a
+    line every `every` s until it is done (stderr, so metrics on stdout stay clean)."""
+    import concurrent.futures as cf
+    t0, backend = time.time(), jax.default_backend()
+    guess = _COLD_COMPILE["cpu" if backend == "cpu" else "gpu"]
+    print(f"compiling the training programs (init, evaluate, run_chunk): {guess} on a first run; "
+          f"cached in {compile_cache.cache_dir()}, a rerun of this config loads them in seconds",
+          file=sys.stderr, flush=True)
+    pending = set(futures.values())
+    while pending:
+        _, pending = cf.wait(pending, timeout=every)
+        if pending:
+            print(f"  still compiling ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
+    print(f"compiled in {time.time() - t0:.0f} s", file=sys.stderr, flush=True)
 
 
 # ------------------------------------------------------------------ outputs

@@ -1,7 +1,19 @@
 #!/usr/bin/env bash
-# The wheels the GPU machine lacks, into ./.whl (carry [".whl"] in every device call):
-# shared/tools/device-wheels' own list plus the runtime dependencies this project adds to it.
-# shapely builds the peg and hole outlines (mjx_envs/shapes.py); pyproject pins >=2.0,<3.
+# The wheels the GPU machine lacks, into ./.whl (carry [".whl"] in every device call), at the
+# versions of constraints.txt, so the CPU and GPU machines run the same packages (the GPU
+# machine keeps its own python 3.12, jax + CUDA, numpy and scipy).
+# shared/tools/device-wheels does the download: its built-in list is replaced, entry by entry,
+# by NAME==VERSION from constraints.txt for every package named in DEVICE_PACKAGES.
+# After a version change, delete .whl first: a wheel left from the old version stops the install.
 set -euo pipefail
 top=$(git rev-parse --show-toplevel)
-exec "$top/../shared/tools/device-wheels" shapely==2.1.2 "$@"
+DEVICE_PACKAGES=(mujoco mujoco-core mujoco-mjx flax optax chex orbax-checkpoint etils trimesh
+  absl-py glfw pyopengl treescope msgpack tensorstore humanize simplejson rich toolz
+  prometheus-client aiofiles uvloop psutil protobuf shapely)
+pins=()
+for p in "${DEVICE_PACKAGES[@]}"; do
+  line=$(grep -iE "^${p//-/[-_]}==" "$top/constraints.txt" || true)
+  [ -n "$line" ] || { echo "error: $p is not in constraints.txt" >&2; exit 1; }
+  pins+=("$p==${line#*==}")   # the built-in list's spelling of the name
+done
+exec "$top/../shared/tools/device-wheels" "${pins[@]}" "$@"
