@@ -127,6 +127,21 @@ def run_name(args: list[str], date: str) -> str:
                      f"s{_flag(args, 'seed', '0')}x{_flag(args, 'num_seeds', '1')}"])
 
 
+def chunks_until(logdir: str, frames: int, frames_per_chunk: int = 2560) -> int:
+    """Chunks a run in `logdir` still needs to reach `frames` (its config.json's chunk size,
+    else the default 2560; the chunks done are the last metrics line's)."""
+    done = 0
+    try:
+        with open(os.path.join(logdir, "config.json")) as fh:
+            frames_per_chunk = json.load(fh)["derived"]["frames_per_chunk"]
+        with open(os.path.join(logdir, "metrics.jsonl")) as fh:
+            lines = [json.loads(x) for x in fh if x.strip()]
+        done = max((x.get("chunk", 0) for x in lines), default=0)
+    except (OSError, ValueError, KeyError):
+        pass
+    return max(0, -(-frames // frames_per_chunk) - done)
+
+
 def wait_all(procs, timeout: float, grace: float, poll: float = 1.0) -> dict[str, float]:
     """Wait for (name, Popen, t0) runs; SIGTERM at `timeout`, SIGKILL `grace` s later.
 
@@ -184,6 +199,9 @@ def main(argv=None):
                         "before SIGKILL; keep timeout + grace + ~20 s of packing under the call limit")
     p.add_argument("--resume", action="store_true",
                    help="continue runs whose run directory exists (a call cut off earlier)")
+    p.add_argument("--until_frames", type=int, default=None,
+                   help="breadth first: stop each run (checkpointed, resumable) at the first chunk that "
+                        "reaches this many frames; runs already there are not started")
     p.add_argument("runs", nargs="+")
     a = p.parse_args(argv)
     date = datetime.date.today().isoformat()
@@ -202,6 +220,12 @@ def main(argv=None):
         cmd = [sys.executable, "-m", "experiments.run", *args, f"--logdir={logdir}", "--no_progress"]
         if a.resume and os.path.isdir(logdir):
             cmd.append("--resume")
+        if a.until_frames is not None:
+            left = chunks_until(logdir, a.until_frames)
+            if left == 0:
+                print(f"== {name}: at {a.until_frames} frames already, not started")
+                continue
+            cmd.append(f"--stop_after_chunks={left}")
         os.makedirs(a.root, exist_ok=True)
         log = open(os.path.join(a.root, name + ".log"), "w")
         procs.append((name, logdir, args, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
