@@ -6,20 +6,23 @@ from __future__ import annotations
 
 import mjx_envs  # noqa: F401  (sets XLA flags before jax)
 
-import argparse
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-
-from mjx_envs import env as env_lib, scripted, shapes, wrappers
+from mjx_envs import shapes
 from experiments import validate
+
+# mjx_envs.wrappers.SCHEME_NAMES, here so the flags are checked before MuJoCo and jax import
+SCHEME_NAMES = ("s2p", "s2p_force", "s2p_sim2real", "drqv2", "drqv2_planned", "maple", "maple_force",
+                "single")
 
 
 def evaluate(task: str, episodes: int, num_envs: int, scheme_name: str = "s2p", seed: int = 0,
              env_config: env_lib.EnvConfig | None = None) -> dict:
     """Runs ceil(episodes / num_envs) rounds of full episodes; returns success and length."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from mjx_envs import env as env_lib, scripted, wrappers
     cfg = env_config or env_lib.EnvConfig(task=task, observation="state")
     env = env_lib.PegInHole(cfg)
     scheme = wrappers.make_scheme(scheme_name)
@@ -56,16 +59,20 @@ def evaluate(task: str, episodes: int, num_envs: int, scheme_name: str = "s2p", 
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    import argparse
+    p = validate.Parser(prog="python -m experiments.oracle", description=__doc__,
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="trapezoid", help=f"one of {', '.join(shapes.TASKS)}, or 'all'")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--num_envs", type=int, default=100)
-    p.add_argument("--scheme", default="s2p", help=f"one of {', '.join(wrappers.SCHEME_NAMES)}")
+    p.add_argument("--scheme", default="s2p", help=f"one of {', '.join(SCHEME_NAMES)}")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     tasks = shapes.TASKS if args.task == "all" else (validate.task(args.task),)
     validate.positive_int("episodes", args.episodes)
     validate.num_envs(args.num_envs)
+    validate.choice("scheme", args.scheme, SCHEME_NAMES)
+    validate.seed(args.seed)
     print(f"{'task':<12} {'success':>8} {'mean len':>9} {'blowups':>8} {'seconds':>8}")
     for task in tasks:
         t0 = time.time()

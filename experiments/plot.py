@@ -9,15 +9,15 @@ gray dashed line marks mid-training, 30K of the paper's 60K frames, where it quo
 """
 from __future__ import annotations
 
-import argparse
 import collections
 import json
 import math
 import os
+import sys
 
 import numpy as np
 
-from experiments import presets
+from experiments import presets, validate
 
 LABELS = {"s2p_drqv2": "S2P-DrQ-v2", "drqv2": "DrQ-v2", "s2p_sac": "S2P-SAC", "maple": "MAPLE",
           "svea": "S2P-SVEA"}
@@ -26,6 +26,9 @@ COLORS = {"s2p_drqv2": "tab:red", "drqv2": "tab:blue", "s2p_sac": "tab:green", "
 
 
 METRICS = {"eval_success": "success rate (%)", "eval_return": "eval return"}
+# matplotlib's Agg canvas formats (FigureCanvasBase.get_supported_filetypes), checked before drawing
+IMAGE_FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff", "webp", "pgf",
+                 "raw", "rgba")
 
 
 def mid_training(last_frames: float) -> float:
@@ -35,16 +38,66 @@ def mid_training(last_frames: float) -> float:
     return half if last_frames >= half else last_frames / 2
 
 
+class RunError(ValueError):
+    """A run directory that cannot be plotted (one line)."""
+
+
+def read_metrics(path: str, warn=None) -> list[dict]:
+    """The lines of a metrics.jsonl. A last line without its newline that is not JSON is
+    what a kill mid-write leaves: skipped, with a warning; any other bad line raises RunError."""
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read()
+    except OSError as e:
+        raise RunError(f"{path} is unreadable ({e.strerror})") from None
+    lines = raw.split(b"\n")
+    complete = raw.endswith(b"\n")
+    if complete:
+        lines = lines[:-1]
+    out = []
+    for i, line in enumerate(lines, 1):
+        try:
+            x = json.loads(line)
+            if not isinstance(x, dict) or not isinstance(x.get("frames"), (int, float)) or "seed" not in x:
+                raise ValueError("not a metrics line (an object with frames and seed)")
+        except (ValueError, UnicodeDecodeError) as e:
+            if i == len(lines) and not complete:
+                (warn or _warn)(f"warning: {path}: skipped the truncated last line {i} "
+                                f"(an interrupted write)")
+                continue
+            raise RunError(f"{path} line {i} is not a metrics line ({type(e).__name__}: "
+                           f"{' '.join(str(e).split())[:120]})") from None
+        out.append(x)
+    if not out:
+        raise RunError(f"{path} has no metrics lines")
+    return out
+
+
+def _warn(message: str) -> None:
+    print(message, file=sys.stderr)
+
+
+def read_config(run_dir: str) -> dict:
+    path = os.path.join(run_dir, "config.json")
+    try:
+        with open(path) as fh:
+            cfg = json.load(fh)["run"]
+        if not isinstance(cfg, dict) or not isinstance(cfg.get("task"), str) or not isinstance(cfg.get("method"), str):
+            raise ValueError("no run.task / run.method")
+    except FileNotFoundError:
+        raise RunError(f"{run_dir} is not a run directory (no config.json)") from None
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise RunError(f"{path} is unreadable ({type(e).__name__}: {' '.join(str(e).split())[:120]})") from None
+    return cfg
+
+
 def load_run(run_dir: str, metric: str = "eval_success"):
     """(config['run'], {seed: (frames, metric)}) from the eval lines of one run."""
-    with open(os.path.join(run_dir, "config.json")) as fh:
-        cfg = json.load(fh)["run"]
+    cfg = read_config(run_dir)
     curves = collections.defaultdict(dict)
-    with open(os.path.join(run_dir, "metrics.jsonl")) as fh:
-        for line in fh:
-            x = json.loads(line)
-            if x.get(metric) is not None:
-                curves[x["seed"]][x["frames"]] = x[metric]
+    for x in read_metrics(os.path.join(run_dir, "metrics.jsonl")):
+        if isinstance(x.get(metric), (int, float)) and not isinstance(x.get(metric), bool):
+            curves[x["seed"]][x["frames"]] = x[metric]
     return cfg, {s: (np.array(sorted(c)), np.array([c[k] for k in sorted(c)])) for s, c in curves.items()}
 
 
@@ -149,6 +202,8 @@ def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_succe
     import matplotlib.pyplot as plt
 
     groups, methods = group_runs(run_dirs, metric)     # task -> label -> {seed: curve}
+    if not any(c for g in groups.values() for c in g.values()):
+        raise RunError(f"no {metric} values in {', '.join(run_dirs)} (no evaluation logged yet)")
     tasks = sorted(groups)
     cols = min(5, len(tasks))
     rows = math.ceil(len(tasks) / cols)
@@ -201,7 +256,7 @@ def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_succe
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m experiments.plot", description=__doc__.split("\n")[0])
+    p = validate.Parser(prog="python -m experiments.plot", description=__doc__.split("\n")[0])
     p.add_argument("run_dirs", nargs="+", help="experiments.run directories")
     p.add_argument("--out", default="success_curves.png", help="output image [default: success_curves.png]")
     p.add_argument("--title", default=None, help="figure title")
@@ -212,8 +267,20 @@ def main(argv=None):
     args = p.parse_args(argv)
     for d in args.run_dirs:
         if not os.path.isfile(os.path.join(d, "metrics.jsonl")):
-            raise SystemExit(f"error: {d} is not a run directory (no metrics.jsonl)")
-    print(table(args.run_dirs, args.metric) if args.table else plot(args.run_dirs, args.out, args.title, args.metric))
+            raise validate.UsageError(f"{d} is not a run directory (no metrics.jsonl)")
+    if not args.table:
+        validate.writable_file("out", args.out)
+        ext = os.path.splitext(args.out)[1].lstrip(".").lower()
+        if ext not in IMAGE_FORMATS:
+            raise validate.UsageError(f"--out={args.out}: unknown image format {ext!r}; allowed: "
+                                      f"{', '.join(IMAGE_FORMATS)}")
+    try:
+        for d in args.run_dirs:          # every run readable before anything is drawn
+            read_config(d)
+            read_metrics(os.path.join(d, "metrics.jsonl"), warn=lambda _: None)
+        print(table(args.run_dirs, args.metric) if args.table else plot(args.run_dirs, args.out, args.title, args.metric))
+    except RunError as e:
+        raise validate.UsageError(str(e)) from None
 
 
 if __name__ == "__main__":

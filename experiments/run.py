@@ -156,6 +156,7 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "videos": (int, "eval points that write a wrist-camera GIF"),
 }
 DR_CURRICULUM_FLAGS = ("dr_start_frames", "dr_ramp_frames")
+MAX_NONFINITE_CHUNKS = 3
 
 
 def _bool(v: str) -> bool:
@@ -168,7 +169,7 @@ def _bool(v: str) -> bool:
 
 def _parser() -> argparse.ArgumentParser:
     gpu, smoke = presets.resolve("default"), presets.resolve("smoke")
-    p = argparse.ArgumentParser(
+    p = validate.Parser(
         prog="python -m experiments.run",
         description="Train S2P or a baseline on an MJX peg-in-hole task. Without --preset: the "
                     "paper's config ('default') on GPU, the 'smoke' config on CPU.",
@@ -190,6 +191,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--stop_after_chunks", type=int, default=None,
                    help="checkpoint and stop after this many chunks of this invocation (tests)")
     p.add_argument("--no_progress", action="store_true", help="no tqdm progress bar")
+    p.add_argument("--max_nonfinite_chunks", type=int, default=MAX_NONFINITE_CHUNKS,
+                   help="stop (checkpointed, resumable) when a seed's losses were NaN/inf in every update "
+                        f"of this many consecutive chunks; 0 = never [default: {MAX_NONFINITE_CHUNKS}]")
     return p
 
 
@@ -197,17 +201,26 @@ def resolve(argv) -> tuple[RunConfig, argparse.Namespace]:
     """Parse and validate flags into a RunConfig; raises UsageError (one line) on bad input."""
     args = _parser().parse_args(argv)
     explicit = {k: v for k, v in vars(args).items() if k in FLAGS and v is not None}
+    if args.stop_after_chunks is not None:
+        validate.positive_int("stop_after_chunks", args.stop_after_chunks)
+    validate.nonnegative_int("max_nonfinite_chunks", args.max_nonfinite_chunks)
     if args.resume:
         if not args.logdir:
             raise validate.UsageError("--resume needs --logdir=RUN_DIR")
+        if os.path.exists(args.logdir) and not os.path.isdir(args.logdir):
+            raise validate.UsageError(f"--logdir={args.logdir} is a file, not a run directory")
         saved = _load_config(args.logdir)
+        validate.writable_dir("logdir", args.logdir, must_exist=True)
         for k, v in explicit.items():
             if _jsonable(saved.get(k)) != _jsonable(v):
                 raise validate.UsageError(f"--{k}={v!r} differs from the run's {saved.get(k)!r} "
                                           f"({args.logdir}/config.json); drop it to resume")
         fields = {f.name for f in dataclasses.fields(RunConfig)}
-        cfg = RunConfig(**{k: (tuple(v) if isinstance(v, list) else v)
-                           for k, v in saved.items() if k in fields})
+        try:
+            cfg = RunConfig(**{k: (tuple(v) if isinstance(v, list) else v)
+                               for k, v in saved.items() if k in fields})
+        except TypeError as e:
+            raise validate.UsageError(f"--resume: {args.logdir}/config.json is unreadable ({e})") from None
         cfg = dataclasses.replace(cfg, logdir=args.logdir)
         _validate(cfg)
         return cfg, args
@@ -229,6 +242,7 @@ def resolve(argv) -> tuple[RunConfig, argparse.Namespace]:
     if os.path.isdir(logdir) and os.listdir(logdir):
         raise validate.UsageError(f"--logdir={logdir} exists and is not empty; pass --resume to continue "
                                   f"it or choose another --logdir")
+    validate.writable_dir("logdir", logdir)
     return cfg, args
 
 
@@ -259,8 +273,11 @@ def _load_config(logdir: str) -> dict:
     try:
         with open(path) as fh:
             saved = json.load(fh)["run"]
-    except (ValueError, KeyError) as e:
-        raise validate.UsageError(f"--resume: {path} is unreadable ({e})") from None
+    except (ValueError, KeyError, TypeError, OSError) as e:
+        raise validate.UsageError(f"--resume: {path} is unreadable ({type(e).__name__}: {e})") from None
+    if not isinstance(saved, dict):
+        raise validate.UsageError(f"--resume: {path} is unreadable (its 'run' is a {type(saved).__name__}, "
+                                  f"not an object)")
     # runs saved before the field existed stored unpadded replay frames
     saved.setdefault("augment_at_gather", False)
     saved.setdefault("complete_dist_mm", 1.0)   # runs saved before the option: the paper's eps_f
@@ -276,6 +293,7 @@ def _validate(cfg: RunConfig) -> None:
         validate.positive_int(name, getattr(cfg, name))
     for name in ("warmup_frames", "num_expl_frames", "videos", "dr_start_frames", "dr_ramp_frames"):
         validate.nonnegative_int(name, getattr(cfg, name))
+    validate.seed(cfg.seed, cfg.num_seeds)
     validate.num_envs(cfg.num_envs, 1 if ndev == 1 or cfg.num_seeds % ndev == 0 else ndev)
     validate.nonnegative_float("reach_orientation_scale", cfg.reach_orientation_scale)
     validate.float_range("complete_dist_mm", cfg.complete_dist_mm, 0.1, 10.0)
@@ -299,7 +317,11 @@ def _validate(cfg: RunConfig) -> None:
     spec = _spec(cfg, scheme)
     share = max(1, cfg.num_envs * cfg.num_seeds // ndev)
     try:
-        replay_lib.check_fits(spec.replay_config(share, _capacity(cfg, scheme)))
+        if jax.default_backend() == "cpu":     # CPU devices share the host's memory: all seeds' buffers
+            replay_lib.check_fits(spec.replay_config(cfg.num_envs * cfg.num_seeds, _capacity(cfg, scheme)),
+                                  available=validate.host_memory_available())
+        else:
+            replay_lib.check_fits(spec.replay_config(share, _capacity(cfg, scheme)))
     except MemoryError as e:
         raise validate.UsageError(str(e)) from None
 
