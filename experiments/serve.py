@@ -8,13 +8,18 @@ paper's transfer), and serves the deterministic policy (`act(...,
 explore=False)`: the actor's mean; tanh(mean) for S2P-SAC, argmax option and
 tanh(mean) of its params for MAPLE).
 
-Protocol (stdlib `http.server`, one thread per request):
+Protocol (stdlib `http.server`, one thread per connection, at most
+--max_connections of them; sockets time out after --timeout seconds):
 
   GET  /info                 JSON: method, task, scheme, streams, obs shape/dtype,
                              checkpoint step, the command mapping
   POST /act?stream=NAME      body: `numpy.save` bytes of uint8 frames (S, H, W, 3),
                              or a batch (N, S, H, W, 3); oldest frame first
                              -> JSON {"action", "command", "target_offset", ...}
+
+Batch sizes are rounded up to a few buckets (1, 2, 4, ..., max_batch; the
+frames are padded, the outputs sliced), so at most that many programs per
+stream are ever compiled. Every bad request gets a JSON 4xx and one log line.
 
 `command` is what the sim's env would receive, one row (a_x, a_y, a_z, a_r)
 per env step of the primitive (SchemeEnv._commands: sub-steps, action
@@ -26,12 +31,13 @@ from __future__ import annotations
 
 import mjx_envs  # noqa: F401  (XLA flags before jax)
 
-import argparse
 import dataclasses
 import importlib
 import io
 import json
 import os
+import re
+import socket
 import sys
 import threading
 import time
@@ -39,6 +45,7 @@ import types
 import urllib.error
 import urllib.parse
 import urllib.request
+from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import jax
@@ -50,6 +57,20 @@ from s2p_jax.checkpoint import CheckpointError
 COMPONENTS = ("a_x", "a_y", "a_z", "a_r")
 UNITS = ("m", "m", "m", "rad")
 DEFAULT_MAX_BATCH = 64
+DEFAULT_TIMEOUT = 10.0           # seconds a connection may wait on its client (idle, head or body)
+DEFAULT_MAX_CONNECTIONS = 32     # handler threads; a further client waits up to the timeout, then 503
+MAX_DRAIN_BYTES = 1 << 30        # a refused body up to this is read (and discarded) before the reply
+BODY_SECONDS_PER_MB = 1.0        # plus the timeout: the whole-body deadline, against a trickling client
+CONTENT_TYPES = ("application/x-npy", "application/octet-stream")   # and none at all
+
+
+def batch_buckets(max_batch: int) -> tuple[int, ...]:
+    """The batch sizes programs are compiled for: powers of two below max_batch, and max_batch."""
+    out, b = [], 1
+    while b < max_batch:
+        out.append(b)
+        b *= 2
+    return tuple(out) + (int(max_batch),)
 
 
 class RequestError(ValueError):
@@ -86,8 +107,11 @@ def freeze(agent_state):
 class Policy:
     """The frozen deterministic policy of one seed, plus the scheme's command mapping.
 
-    `act(frames, stream)` is one jitted program per (stream, batch size); it
-    runs the agent module's own `act(..., explore=False)` and the scheme env's
+    `act(frames, stream)` is one jitted program per (stream, batch bucket): a
+    batch of N is padded to the smallest of `batch_buckets(max_batch)` >= N and
+    the outputs sliced back (rows are independent), so a client sweeping N
+    compiles log2(max_batch) + 1 programs per stream, not max_batch. It runs the
+    agent module's own `act(..., explore=False)` and the scheme env's
     `_commands`, so the server and the training loop cannot disagree.
     """
 
@@ -102,6 +126,7 @@ class Policy:
         self.env_config = env_config
         self.meta = dict(meta)
         self.max_batch = int(max_batch)
+        self.buckets = batch_buckets(self.max_batch)
         self.names = stream_names(self.scheme)
         if len(self.names) != self.spec.num_streams:
             raise ValueError(f"scheme {self.scheme.name!r} has {len(self.names)} streams, "
@@ -148,10 +173,14 @@ class Policy:
         """{'action' (N, A) or (A,), 'command' (..., env_steps, 4), 'target_offset' (same)} numpy."""
         s = self.stream_index(stream)
         obs, batched = self.check_frames(frames)
+        n = obs.shape[0]
+        bucket = next(b for b in self.buckets if b >= n)
+        if bucket > n:
+            obs = np.concatenate([obs, np.zeros((bucket - n, *obs.shape[1:]), obs.dtype)])
         with self._lock:
-            self.batch_sizes.add((stream, obs.shape[0]))
+            self.batch_sizes.add((stream, bucket))
         action, cmds, offsets = jax.device_get(self._fn(self.frozen, jnp.asarray(obs), s))
-        out = {"action": action, "command": cmds, "target_offset": offsets}
+        out = {"action": action[:n], "command": cmds[:n], "target_offset": offsets[:n]}
         return out if batched else {k: v[0] for k, v in out.items()}
 
     def warm(self, batch: int = 1) -> None:
@@ -310,51 +339,151 @@ def _json(obj) -> bytes:
     return (json.dumps(obj) + "\n").encode()
 
 
-class _Handler(BaseHTTPRequestHandler):
-    protocol_version = "HTTP/1.1"
-    policy: Policy = None        # set by make_server
-    verbose: bool = False
+def _stderr_line(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
 
-    def log_message(self, fmt, *args):   # quiet unless --verbose
+
+def _one_line(message) -> str:
+    return " ".join(str(message).split())
+
+
+class _Handler(BaseHTTPRequestHandler):
+    """One connection. Bounded in time (socket timeout `timeout`, a whole-body deadline)
+    and memory (a body is only kept whole when it can be a valid /act request; others
+    are drained in chunks); every client error is a JSON 4xx and one `log` line."""
+
+    protocol_version = "HTTP/1.1"
+    policy: Policy = None        # set by make_server / PolicyServer.set_policy
+    verbose: bool = False
+    timeout = DEFAULT_TIMEOUT    # socketserver.StreamRequestHandler: the socket's timeout
+    log = staticmethod(_stderr_line)
+
+    def _who(self) -> str:
+        return f"{self.client_address[0]}:{self.client_address[1]}"
+
+    def log_message(self, fmt, *args):   # requests: quiet unless --verbose
         if self.verbose:
-            super().log_message(fmt, *args)
+            self.log(f"serve: {self._who()} {_one_line(fmt % args)}")
+
+    def log_error(self, fmt, *args):     # http.server's own (a timed-out request line)
+        self.log(f"serve: {self._who()} {_one_line(fmt % args)}")
 
     def _send(self, code: int, payload: dict) -> None:
         body = _json(payload)
         self.send_response(code)
         self.send_header("Content-Type", "application/json")
         self.send_header("Content-Length", str(len(body)))
+        if self.close_connection:
+            self.send_header("Connection", "close")
         self.end_headers()
         self.wfile.write(body)
 
-    def _error(self, code: int, message: str) -> None:
-        self._send(code, {"error": " ".join(str(message).split())})
+    def _error(self, code: int, message: str, close: bool = False) -> None:
+        message = _one_line(message)
+        if close:
+            self.close_connection = True
+        self.log(f"serve: {self._who()} {self.command or '-'} {_one_line(self.path or '-')[:200]} "
+                 f"-> {code} {message}")
+        self._send(code, {"error": message})
+
+    def send_error(self, code, message=None, explain=None):
+        """http.server's protocol errors (bad request line or version, headers too long,
+        unsupported method) as JSON 4xx; the connection closes."""
+        code = int(code)
+        if code == HTTPStatus.NOT_IMPLEMENTED:
+            code, message = 405, f"method {self.command!r} not allowed; allowed: GET, POST"
+        elif code >= 500:
+            code = 400
+        if self.request_version == "HTTP/0.9":      # a bad request line: still a real HTTP reply
+            self.request_version = "HTTP/1.0"
+        if not getattr(self, "path", None):
+            self.path = "-"
+        try:
+            self._error(code, message or HTTPStatus(code).phrase, close=True)
+        except OSError:
+            self.close_connection = True
 
     def do_GET(self):
         path = urllib.parse.urlparse(self.path).path
+        if self.headers.get("Content-Length") not in (None, "0"):
+            return self._error(400, "a GET has no body; allowed: GET /info, POST /act?stream=NAME", close=True)
         if path == "/info":
             self._send(200, self.policy.info())
         else:
             self._error(404, f"unknown path {path!r} for GET; allowed: GET /info, POST /act?stream=NAME")
 
+    def _content_length(self) -> int | None:
+        """The declared body size; None after an error reply (the connection then closes)."""
+        if self.headers.get("Transfer-Encoding") is not None:
+            self._error(411, f"Transfer-Encoding {self.headers['Transfer-Encoding']!r} not allowed; "
+                             f"send the body with a Content-Length", close=True)
+            return None
+        values = self.headers.get_all("Content-Length") or []
+        if not values:
+            self._error(411, "no Content-Length; send the frames as numpy.save bytes with a Content-Length",
+                        close=True)
+            return None
+        if len(values) > 1 or not re.fullmatch(r"[0-9]{1,18}", values[0].strip(), re.ASCII):
+            self._error(400, f"Content-Length {', '.join(map(repr, values))} not allowed; expected one "
+                             f"decimal byte count", close=True)
+            return None
+        return int(values[0].strip())
+
+    def _read_body(self, n: int, keep: bool) -> bytes | None:
+        """Read n bytes in 64 KiB pieces (kept only if `keep`) within the socket timeout per
+        piece and a whole-body deadline. None (after a 408 and close) if the client stalls."""
+        deadline = time.monotonic() + self.timeout + BODY_SECONDS_PER_MB * n / 2**20
+        parts, got = [], 0
+        try:
+            while got < n:
+                if time.monotonic() > deadline:
+                    raise TimeoutError("body deadline")
+                piece = self.rfile.read(min(65536, n - got))
+                if not piece:
+                    break
+                got += len(piece)
+                if keep:
+                    parts.append(piece)
+        except (TimeoutError, socket.timeout):
+            pass
+        if got < n:
+            self.close_connection = True
+            try:
+                self._error(408, f"body of {got} of the {n} bytes of Content-Length after "
+                                 f"{self.timeout:g} s without data or the body deadline; closed", close=True)
+            except OSError:
+                pass
+            return None
+        return b"".join(parts) if keep else b""
+
+    def _refuse(self, n: int, code: int, message: str) -> None:
+        """An error reply to a request with an n-byte body: drained first, so the client
+        (which sends its whole body before it reads) sees the reply, not a broken pipe."""
+        if n > MAX_DRAIN_BYTES:
+            return self._error(code, message, close=True)
+        if self._read_body(n, keep=False) is not None:
+            self._error(code, message)
+
     def do_POST(self):
         url = urllib.parse.urlparse(self.path)
-        length = self.headers.get("Content-Length")
-        n = int(length) if length and length.isdigit() else None
-        if url.path != "/act":
-            if n:
-                self.rfile.read(n)
-            return self._error(404, f"unknown path {url.path!r} for POST; allowed: POST /act?stream=NAME, GET /info")
+        n = self._content_length()
         if n is None:
-            self.close_connection = True
-            return self._error(411, "no Content-Length; send the frames as numpy.save bytes")
+            return
+        if url.path != "/act":
+            return self._refuse(n, 404, f"unknown path {url.path!r} for POST; allowed: POST /act?stream=NAME, "
+                                        f"GET /info")
+        ctype = (self.headers.get("Content-Type") or "").split(";")[0].strip().lower()
+        if ctype and ctype not in CONTENT_TYPES:
+            return self._refuse(n, 415, f"Content-Type {ctype!r} not allowed; allowed: "
+                                        f"{', '.join(CONTENT_TYPES)} (numpy.save bytes)")
         p = self.policy
         limit = p.max_batch * int(np.prod(p.obs_shape)) + 4096
         if n > limit:
-            self.close_connection = True
-            return self._error(413, f"body of {n} bytes not allowed; at most {limit} "
-                                    f"({p.max_batch} uint8 frame stacks {p.obs_shape})")
-        body = self.rfile.read(n)
+            return self._refuse(n, 413, f"body of {n} bytes not allowed; at most {limit} "
+                                        f"({p.max_batch} uint8 frame stacks {p.obs_shape})")
+        body = self._read_body(n, keep=True)
+        if body is None:
+            return
         stream = urllib.parse.parse_qs(url.query).get("stream", [None])[0]
         try:
             p.stream_index(stream)
@@ -379,13 +508,89 @@ class _Handler(BaseHTTPRequestHandler):
                          "compute_ms": round(1e3 * dt, 3)})
 
 
-def make_server(policy: Policy, host: str = "127.0.0.1", port: int = 8765,
-                verbose: bool = False) -> ThreadingHTTPServer:
-    """A ThreadingHTTPServer for `policy` (port 0 = a free port; see server.server_address)."""
-    handler = type("PolicyHandler", (_Handler,), {"policy": policy, "verbose": verbose})
-    server = ThreadingHTTPServer((host, port), handler)
-    server.daemon_threads = True
-    return server
+class PolicyServer(ThreadingHTTPServer):
+    """ThreadingHTTPServer with at most `max_connections` handler threads: a further
+    connection waits (in the accept loop) up to the handler timeout for a free slot,
+    then gets a JSON 503 and is closed. Connection errors are one log line, no traceback."""
+
+    daemon_threads = True
+
+    def __init__(self, address, handler, max_connections: int = DEFAULT_MAX_CONNECTIONS):
+        self.max_connections = int(max_connections)
+        self._slots = threading.BoundedSemaphore(self.max_connections)
+        super().__init__(address, handler)
+
+    def set_policy(self, policy: Policy) -> None:
+        self.RequestHandlerClass.policy = policy
+
+    def process_request(self, request, client_address):
+        if not self._slots.acquire(timeout=self.RequestHandlerClass.timeout):
+            self._busy(request, client_address)
+            return
+        try:
+            super().process_request(request, client_address)      # starts the thread
+        except BaseException:
+            self._slots.release()
+            raise
+
+    def process_request_thread(self, request, client_address):
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._slots.release()
+
+    def _busy(self, request, client_address) -> None:
+        body = _json({"error": f"server busy: {self.max_connections} connections open (--max_connections); "
+                               f"retry"})
+        self.RequestHandlerClass.log(f"serve: {client_address[0]}:{client_address[1]} -> 503 busy "
+                                     f"({self.max_connections} connections open)")
+        try:
+            request.settimeout(1.0)
+            request.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
+                            b"Connection: close\r\nContent-Length: %d\r\n\r\n" % len(body) + body)
+        except OSError:
+            pass
+        self._close(request, linger=0.05)     # the accept loop: only what has already arrived
+
+    def shutdown_request(self, request):
+        self._close(request, linger=0.5)
+
+    def _close(self, request, linger: float, max_bytes: int = 1 << 20) -> None:
+        """A lingering close: stop writing, read (and drop) what the client still sends for up
+        to `linger` s of silence, then close. Closing with unread input sends a TCP reset, which
+        can destroy the reply before the client reads it (a rejected head or body)."""
+        try:
+            request.shutdown(socket.SHUT_WR)
+            request.settimeout(linger)
+            deadline, got = time.monotonic() + 2 * linger + 0.5, 0
+            while got < max_bytes and time.monotonic() < deadline:
+                chunk = request.recv(65536)
+                if not chunk:
+                    break
+                got += len(chunk)
+        except OSError:
+            pass
+        self.close_request(request)
+
+    def handle_error(self, request, client_address):
+        e = sys.exc_info()[1]
+        self.RequestHandlerClass.log(f"serve: {client_address[0]}:{client_address[1]} connection error: "
+                                     f"{type(e).__name__}: {_one_line(e)}")
+
+
+def make_server(policy: Policy | None, host: str = "127.0.0.1", port: int = 8765, verbose: bool = False,
+                timeout: float = DEFAULT_TIMEOUT, max_connections: int = DEFAULT_MAX_CONNECTIONS,
+                log=None) -> PolicyServer:
+    """A bound PolicyServer for `policy` (port 0 = a free port; see server.server_address).
+
+    `policy` may be None and set later (`set_policy`): the CLI binds first, so a port in
+    use is an error before anything loads. `log(line)` receives one line per client
+    error (default: stderr).
+    """
+    attrs = {"policy": policy, "verbose": verbose, "timeout": float(timeout),
+             "log": staticmethod(log or _stderr_line)}
+    handler = type("PolicyHandler", (_Handler,), attrs)
+    return PolicyServer((host, port), handler, max_connections)
 
 
 # ------------------------------------------------------------------ client
@@ -460,16 +665,21 @@ def bench(policy: Policy, url: str, n: int = 100, batch: int = 1, seed: int = 0)
 
 # ------------------------------------------------------------------ CLI
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m experiments.serve",
-                                description="Serve a run's frozen deterministic policy over HTTP "
-                                            "(GET /info, POST /act?stream=NAME); see docs/serving.md.")
+def _parser():
+    from experiments import validate
+    p = validate.Parser(prog="python -m experiments.serve",
+                        description="Serve a run's frozen deterministic policy over HTTP "
+                                    "(GET /info, POST /act?stream=NAME); see docs/serving.md.")
     p.add_argument("run_dir", nargs="?", help="a run directory of experiments.run (config.json, checkpoints/)")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8765, help="0 = a free port (printed)")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (chunks done) [default: latest]")
     p.add_argument("--seed_index", type=int, default=0, help="which of the run's seeds [default: 0]")
     p.add_argument("--max_batch", type=int, default=DEFAULT_MAX_BATCH, help="largest N of a batched request")
+    p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT,
+                   help=f"seconds a connection may wait on its client [default: {DEFAULT_TIMEOUT:g}]")
+    p.add_argument("--max_connections", type=int, default=DEFAULT_MAX_CONNECTIONS,
+                   help=f"concurrent connections (handler threads) [default: {DEFAULT_MAX_CONNECTIONS}]")
     p.add_argument("--bench", type=int, default=0, metavar="N",
                    help="time N batch-1 requests per stream against the started server, print, exit")
     p.add_argument("--bench_batch", type=int, default=1, help="frame stacks per --bench request")
@@ -483,53 +693,94 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+MAX_BATCH_LIMIT = 4096
+MAX_CONNECTIONS_LIMIT = 1024
+
+
+def check_args(args) -> None:
+    """Every flag checked before anything loads or compiles (validate.UsageError, one line)."""
+    from experiments import presets, run, validate
+    validate.port(args.port)
+    if not args.host:
+        raise validate.UsageError("--host is empty; e.g. 127.0.0.1")
+    validate.int_range("max_batch", args.max_batch, 1, MAX_BATCH_LIMIT)
+    validate.nonnegative_int("bench", args.bench)
+    validate.int_range("bench_batch", args.bench_batch, 1, args.max_batch)
+    validate.float_range("timeout", args.timeout, 0.01, 3600.0)
+    validate.int_range("max_connections", args.max_connections, 1, MAX_CONNECTIONS_LIMIT)
+    if args.step is not None:
+        validate.nonnegative_int("step", args.step)
+    validate.nonnegative_int("seed_index", args.seed_index)
+    if args.untrained:
+        if args.run_dir:
+            raise validate.UsageError("give RUN_DIR or --untrained, not both")
+        validate.preset(args.preset, presets.PRESETS)
+        validate.method(args.method, run.METHODS)
+        validate.task(args.task)
+    elif not args.run_dir:
+        raise validate.UsageError("RUN_DIR missing (or pass --untrained)")
+
+
+def bind(args) -> PolicyServer:
+    """The server socket, bound before the policy loads: a port in use is a one-line error at once."""
+    from experiments import validate
+    try:
+        return make_server(None, args.host, args.port, args.verbose, args.timeout, args.max_connections)
+    except socket.gaierror as e:
+        raise validate.UsageError(f"--host={args.host}: {e.strerror or e}") from None
+    except OSError as e:
+        why = e.strerror or str(e)
+        raise validate.UsageError(f"--host={args.host} --port={args.port}: cannot listen ({why}); "
+                                  f"choose another --port (0 = a free one)") from None
+
+
 def main(argv=None) -> int:
-    args = _parser().parse_args(sys.argv[1:] if argv is None else list(argv))
+    from experiments import validate
+    try:
+        args = _parser().parse_args(sys.argv[1:] if argv is None else list(argv))
+        check_args(args)
+        server = bind(args)
+    except validate.UsageError as e:
+        print(e.code, file=sys.stderr)
+        return 2
     from experiments import compile_cache
     compile_cache.enable()
     try:
-        if args.max_batch < 1 or args.bench < 0 or args.bench_batch < 1:
-            raise ValueError(f"--max_batch={args.max_batch}, --bench={args.bench}, --bench_batch="
-                             f"{args.bench_batch}: need max_batch >= 1, bench >= 0, bench_batch >= 1")
-        if args.untrained:
-            if args.run_dir:
-                raise ValueError("give RUN_DIR or --untrained, not both")
-            policy = untrained_policy(args.method, args.task, args.preset, args.force_penalty,
-                                      max_batch=args.max_batch)
-        elif not args.run_dir:
-            raise ValueError("RUN_DIR missing (or pass --untrained)")
-        else:
-            policy = load_policy(args.run_dir, args.step, args.seed_index, args.max_batch)
-    except (CheckpointError, ValueError, KeyError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    t0 = time.perf_counter()
-    policy.warm(1)
-    warm_s = time.perf_counter() - t0
-    server = make_server(policy, args.host, args.port, args.verbose)
-    host, port = server.server_address[:2]
-    url = f"http://{host}:{port}"
-    info = policy.info()
-    ck = info["checkpoint"]
-    source = f"{info['run_dir']} step {ck['step']}" if ck else f"an untrained {args.preset} config"
-    print(f"serving {info['method']} ({info['scheme']}: {', '.join(policy.names)}) of {source} at {url} "
-          f"on {jax.devices()[0].platform} (batch-1 programs compiled in {warm_s:.1f} s)", flush=True)
-    if args.bench:
-        thread = threading.Thread(target=server.serve_forever, daemon=True)
-        thread.start()
         try:
-            for r in bench(policy, url, args.bench, args.bench_batch):
-                print(f"bench {r['stream']}: batch {r['batch']}, {r['n']} requests: HTTP round trip "
-                      f"median {r['http_ms_median']:.2f} ms (p90 {r['http_ms_p90']:.2f}); in-process act "
-                      f"median {r['act_ms_median']:.2f} ms (p90 {r['act_ms_p90']:.2f})", flush=True)
-        finally:
-            server.shutdown()
-            server.server_close()
-        return 0
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
+            if args.untrained:
+                policy = untrained_policy(args.method, args.task, args.preset, args.force_penalty,
+                                          max_batch=args.max_batch)
+            else:
+                policy = load_policy(args.run_dir, args.step, args.seed_index, args.max_batch)
+        except (CheckpointError, ValueError, KeyError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        t0 = time.perf_counter()
+        policy.warm(1)
+        warm_s = time.perf_counter() - t0
+        server.set_policy(policy)
+        host, port = server.server_address[:2]
+        url = f"http://{host}:{port}"
+        info = policy.info()
+        ck = info["checkpoint"]
+        source = f"{info['run_dir']} step {ck['step']}" if ck else f"an untrained {args.preset} config"
+        print(f"serving {info['method']} ({info['scheme']}: {', '.join(policy.names)}) of {source} at {url} "
+              f"on {jax.devices()[0].platform} (batch-1 programs compiled in {warm_s:.1f} s)", flush=True)
+        if args.bench:
+            thread = threading.Thread(target=server.serve_forever, daemon=True)
+            thread.start()
+            try:
+                for r in bench(policy, url, args.bench, args.bench_batch):
+                    print(f"bench {r['stream']}: batch {r['batch']}, {r['n']} requests: HTTP round trip "
+                          f"median {r['http_ms_median']:.2f} ms (p90 {r['http_ms_p90']:.2f}); in-process act "
+                          f"median {r['act_ms_median']:.2f} ms (p90 {r['act_ms_p90']:.2f})", flush=True)
+            finally:
+                server.shutdown()
+            return 0
+        try:
+            server.serve_forever()
+        except KeyboardInterrupt:
+            pass
     finally:
         server.server_close()
     return 0

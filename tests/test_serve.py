@@ -8,15 +8,19 @@ smoke network (no MJX env needed for their command mapping).
 from __future__ import annotations
 
 import hashlib
+import http.client
 import io
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import threading
+import time
 import urllib.error
 import urllib.request
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import numpy as np
@@ -82,7 +86,8 @@ def served(tmp_path_factory):
 
 def post(url, body: bytes, query="stream=location", path="/act"):
     """(status, parsed JSON) of a raw POST."""
-    req = urllib.request.Request(f"{url}{path}?{query}", data=body, method="POST")
+    req = urllib.request.Request(f"{url}{path}?{query}", data=body, method="POST",
+                                 headers={"Content-Type": "application/x-npy"})
     try:
         with urllib.request.urlopen(req, timeout=30) as r:
             return r.status, json.loads(r.read())
@@ -199,16 +204,26 @@ def test_bad_requests_other(served):
     assert served["client"].act(frames(), "location")["action"].shape == (4,)
 
 
-def test_one_program_per_stream_and_batch_size(served):
+def test_batch_sizes_share_a_few_bucketed_programs(served):
     policy, client = served["policy"], served["client"]
+    assert policy.buckets == (1, 2, 4, 8, 16, 32, 64) == serve.batch_buckets(64)
+    assert serve.batch_buckets(1) == (1,) and serve.batch_buckets(48) == (1, 2, 4, 8, 16, 32, 48)
     before = policy.compiled_programs()
     for _ in range(3):
         for name in policy.names:
             client.act(frames(5), name)
             client.act(frames(), name)                               # batch 1: warmed at start
-    assert policy.compiled_programs() - before == 2                  # batch 5, once per stream
-    assert {(n, 1) for n in policy.names} | {(n, 5) for n in policy.names} <= policy.batch_sizes
-    assert policy.compiled_programs() == len(policy.batch_sizes)
+    assert policy.compiled_programs() - before <= 2                  # bucket 8, once per stream
+    assert {(n, 1) for n in policy.names} | {(n, 8) for n in policy.names} <= policy.batch_sizes
+    x = frames(64, seed=4)
+    for n in list(range(1, 21)) + [33, 64]:                          # 22 sizes -> buckets 1..64
+        out = client.act(x[:n], "location")
+        assert out["action"].shape == (n, 4) and out["command"].shape == (n, 1, 4)
+    assert {b for name, b in policy.batch_sizes if name == "location"} == set(policy.buckets)
+    assert policy.compiled_programs() == len(policy.batch_sizes) <= 2 * len(policy.buckets)
+    # a padded batch gives each row what it gives alone
+    np.testing.assert_allclose(client.act(x[:5], "location")["action"][3],
+                               client.act(x[3], "location")["action"], rtol=1e-5, atol=1e-6)
 
 
 def test_serving_left_the_run_dir_untouched(served):
@@ -320,3 +335,176 @@ def test_every_method_serves_its_deterministic_action(method, force, scheme, dim
         if method in ("s2p_sac", "maple"):                 # stochastic: the mean / argmax is served
             noisy = np.asarray(agent_act(state, x, s, jax.random.PRNGKey(5), 10**6, True))
             assert not np.allclose(noisy, want)
+
+
+# ------------------------------------------------------------------ a bounded loopback stress test
+
+def _rss() -> int:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    raise AssertionError("no VmRSS")
+
+
+def raw_http(port: int, data: bytes, body: bytes | None = None, timeout: float = 10.0):
+    """Send raw bytes (then `body`, if any, in 1 MiB pieces) on a fresh connection; return
+    (status, headers, parsed JSON body) of the reply, or (None, {}, None) if it closed without one."""
+    sock = socket.create_connection(("127.0.0.1", port), timeout=timeout)
+    try:
+        sock.sendall(data)
+        if body is not None:
+            view = memoryview(body)
+            for i in range(0, len(view), 1 << 20):
+                sock.sendall(view[i:i + (1 << 20)])
+        buf = b""
+        while True:
+            if b"\r\n\r\n" in buf:
+                head, rest = buf.split(b"\r\n\r\n", 1)
+                headers = dict(line.split(": ", 1) for line in head.decode("latin-1").split("\r\n")[1:])
+                n = int(headers.get("Content-Length", -1))
+                if 0 <= n <= len(rest):
+                    return int(head.split()[1]), headers, json.loads(rest[:n])
+            chunk = sock.recv(65536)
+            if not chunk:
+                return None, {}, None
+            buf += chunk
+    finally:
+        sock.close()
+
+
+MALFORMED = [
+    (b"GARBAGE\r\n\r\n", 400),
+    (b"\x00\xff\xfe binary \x01\r\n\r\n", 400),
+    (b"GET /info HTTP/2.0\r\n\r\n", 400),
+    (b"GET /info HTTP/x.y\r\n\r\n", 400),
+    (b"PUT /act HTTP/1.1\r\nHost: a\r\n\r\n", 405),
+    (b"DELETE /info HTTP/1.1\r\nHost: a\r\n\r\n", 405),
+    (b"GET /nope HTTP/1.1\r\nHost: a\r\nConnection: close\r\n\r\n", 404),
+    (b"GET /info HTTP/1.1\r\nContent-Length: 5\r\n\r\nhello", 400),
+    (b"POST /act?stream=location HTTP/1.1\r\nContent-Length: \xc2\xb2\r\n\r\n", 400),
+    (b"POST /act?stream=location HTTP/1.1\r\nContent-Length: -1\r\n\r\n", 400),
+    (b"POST /act?stream=location HTTP/1.1\r\nContent-Length: 1e3\r\n\r\n", 400),
+    (b"POST /act?stream=location HTTP/1.1\r\nContent-Length: 3\r\nContent-Length: 3\r\n\r\nabc", 400),
+    (b"POST /act?stream=location HTTP/1.1\r\nContent-Length: 99999999999999999999\r\n\r\n", 400),
+    (b"POST /act?stream=location HTTP/1.1\r\nHost: a\r\n\r\n", 411),
+    (b"POST /act?stream=location HTTP/1.1\r\nTransfer-Encoding: chunked\r\n\r\n3\r\nabc\r\n0\r\n\r\n", 411),
+    (b"POST /act?stream=location HTTP/1.1\r\nContent-Type: text/plain\r\nContent-Length: 5\r\n"
+     b"Connection: close\r\n\r\nhello", 415),
+    (b"POST /act?stream=location HTTP/1.1\r\nContent-Length: 5\r\nConnection: close\r\n\r\nhello", 400),
+    (b"GET /info HTTP/1.1\r\nX-Long: " + b"a" * 70_000 + b"\r\n\r\n", 431),
+    (b"GET /info HTTP/1.1\r\n" + b"".join(b"X-%d: 1\r\n" % i for i in range(150)) + b"\r\n", 431),
+    (b"GET /" + b"a" * 70_000 + b" HTTP/1.1\r\n\r\n", 414),
+]
+
+
+@pytest.fixture(scope="module")
+def stress_server():
+    policy = serve.untrained_policy("s2p_drqv2", "square", "smoke", image_size=16, max_batch=8)
+    policy.warm(1)
+    lines: list[str] = []
+    server = serve.make_server(policy, "127.0.0.1", 0, timeout=1.0, max_connections=8, log=lines.append)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield policy, server, lines
+    server.shutdown()
+    server.server_close()
+
+
+def test_stress_malformed_oversized_slow_concurrent(stress_server):
+    policy, server, lines = stress_server
+    port = server.server_address[1]
+    client = serve.PolicyClient(f"http://127.0.0.1:{port}", timeout=30)
+    x = frames()
+
+    def valid():
+        assert client.act(x, "location")["action"].shape == (4,)
+
+    for b in policy.buckets:             # every program compiled before the baseline
+        policy.warm(b)
+    valid()
+    t_start = time.monotonic()
+    threads0, rss0 = threading.active_count(), _rss()
+
+    # malformed: every one a JSON 4xx with a one-line error
+    for data, code in MALFORMED:
+        status, headers, out = raw_http(port, data)
+        assert status == code and headers["Content-Type"] == "application/json", (data[:60], status, out)
+        assert "\n" not in out["error"], out
+    valid()
+
+    # oversized: a 48 MiB body to an unknown path is drained, not held (peak RSS sampled)
+    peak, stop = [rss0], threading.Event()
+
+    def sample():
+        while not stop.is_set():
+            peak.append(_rss())
+            time.sleep(0.005)
+
+    sampler = threading.Thread(target=sample)
+    sampler.start()
+    big = b"\x01" * (48 << 20)          # real pages: the client's copy counts in the peak
+    status, _, out = raw_http(port, b"POST /upload HTTP/1.1\r\nContent-Length: %d\r\n\r\n" % len(big), big)
+    assert status == 404 and "unknown path '/upload'" in out["error"]
+    # over-limit /act bodies: a 413 after the body is drained, so no client sees a broken pipe
+    over = b"\x01" * (4 << 20)
+
+    def oversized(_):
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+        conn.request("POST", "/act?stream=location", body=over, headers={"Content-Type": "application/x-npy"})
+        r = conn.getresponse()
+        body = json.loads(r.read())
+        conn.close()
+        return r.status, body["error"]
+
+    with ThreadPoolExecutor(12) as pool:
+        got = list(pool.map(oversized, range(24)))
+    stop.set()
+    sampler.join()
+    assert all(st == 413 and "not allowed; at most" in e for st, e in got), got[:3]
+    assert max(peak) - rss0 < (48 << 20) + (24 << 20), (max(peak) - rss0) / 2**20   # the client's buffers only
+    del big, over
+    valid()
+
+    # slow: clients that promise a body and stall, and ones that send nothing, beyond max_connections
+    slow = []
+    for i in range(20):
+        s = socket.create_connection(("127.0.0.1", port), timeout=10)
+        if i % 2:
+            s.sendall(b"POST /act?stream=location HTTP/1.1\r\nContent-Length: 10000\r\n\r\n0123456789")
+        slow.append(s)
+    t0 = time.monotonic()
+    for s in slow:                       # each is answered (408, 503) or closed by the server
+        data = b""
+        while True:
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            data += chunk
+        assert data == b"" or data.split()[1] in (b"408", b"503"), data[:100]
+        s.close()
+    assert time.monotonic() - t0 < 15
+    valid()
+
+    # concurrent: valid requests from 8 threads interleaved with malformed ones
+    def mixed(i):
+        if i % 3 == 0:
+            status, _, out = raw_http(port, MALFORMED[i % len(MALFORMED)][0])
+            return status is not None and 400 <= status < 500
+        out = client.act(frames(1 + i % 8, seed=i), "location" if i % 2 else "insertion")
+        return out["action"].shape[0] == 1 + i % 8
+
+    with ThreadPoolExecutor(8) as pool:
+        assert all(pool.map(mixed, range(96)))
+
+    # back to baseline: handler threads end, memory stays
+    deadline = time.monotonic() + 10
+    while threading.active_count() > threads0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert threading.active_count() <= threads0, threading.enumerate()
+    assert _rss() - rss0 < 64 << 20, (_rss() - rss0) / 2**20
+    valid()
+    # the log: one line per client error, never a traceback
+    assert lines and all("\n" not in x and "Traceback" not in x for x in lines)
+    assert sum(" -> 4" in x for x in lines) >= len(MALFORMED) + 25
+    assert time.monotonic() - t_start < 60
