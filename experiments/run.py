@@ -421,7 +421,8 @@ def build(cfg: RunConfig) -> Built:
                                 "lateral_mm": 1e3 * st.env.metrics["lateral"],
                                 "orientation_err_deg": jnp.degrees(st.env.metrics["orientation_error"])},
         stage_names=env_lib.STAGES,
-        reset_takes_frames=cfg.domain_randomization, eval_reset=eval_reset)
+        reset_takes_frames=cfg.domain_randomization, eval_reset=eval_reset,
+        blowup=lambda st: st.env.metrics["blowup"])
     spec = _spec(cfg, scheme)
     fpd = scheme.env_steps_per_decision
     tcfg = train.TrainConfig(num_envs=cfg.num_envs, num_seeds=cfg.num_seeds,
@@ -485,7 +486,12 @@ def precompile(b: Built, cfg: RunConfig) -> None:
 # chunk metrics written above in their own form; every other key of run_chunk's
 # metrics is the agent's (critic_loss, ..., S2P-SAC's alpha_0, MAPLE's alpha_s, ...)
 CHUNK_KEYS = frozenset({"train_return", "train_success", "train_episodes", "env_frames",
-                        "train_reward", "updates"})
+                        "train_reward", "updates", "train_blowups", "nonfinite_updates"})
+
+
+def nonfinite_streaks(streaks: list[int], updates, nonfinite) -> list[int]:
+    """Per seed, consecutive chunks (up to this one) whose every update had non-finite metrics."""
+    return [k + 1 if int(u) > 0 and int(b) >= int(u) else 0 for k, u, b in zip(streaks, updates, nonfinite)]
 
 
 def _due(every: int, frames: int, prev: int) -> bool:
@@ -652,6 +658,8 @@ def main(argv=None) -> str:
     bar = tqdm(total=n_chunks * b.frames_per_chunk, initial=chunk * b.frames_per_chunk, unit="frame",
                disable=args.no_progress, dynamic_ncols=True, desc=f"{cfg.task}/{cfg.method}")
     done_here = 0
+    streaks = [0] * len(seeds)
+    diverged: list[int] = []
     with _Stop() as stop:
         while chunk < n_chunks:
             t0 = time.time()
@@ -669,6 +677,7 @@ def main(argv=None) -> str:
                         "train_return": _scalar(m["train_return"][i]) if m["train_episodes"][i] else None,
                         "train_success": _scalar(m["train_success"][i]) if m["train_episodes"][i] else None,
                         "train_episodes": int(m["train_episodes"][i]),
+                        "train_blowups": int(m["train_blowups"][i]),
                         "eval_success": _scalar(ev["eval_success"][i]) if ev else None,
                         "eval_return": _scalar(ev["eval_return"][i]) if ev else None,
                         **{k: _scalar(v[i]) for k, v in (ev or {}).items()
@@ -680,10 +689,13 @@ def main(argv=None) -> str:
                 updated = bool(m["updates"][i])      # learner metrics are None before the first update
                 for k in ("train_reward", "updates", *sorted(set(m) - CHUNK_KEYS)):
                     line[k] = _scalar(m[k][i]) if updated or k in ("train_reward", "updates") else None
+                line["nonfinite_updates"] = int(m["nonfinite_updates"][i])   # NaN/inf losses: null above
                 lines.append(line)
             write(lines)
-            stopping = stop.signum is not None or (args.stop_after_chunks is not None
-                                                   and done_here >= args.stop_after_chunks)
+            streaks = nonfinite_streaks(streaks, m["updates"], m["nonfinite_updates"])
+            diverged = [s for s, k in zip(seeds, streaks) if args.max_nonfinite_chunks and k >= args.max_nonfinite_chunks]
+            stopping = stop.signum is not None or bool(diverged) or (args.stop_after_chunks is not None
+                                                                     and done_here >= args.stop_after_chunks)
             if chunk == n_chunks or stopping or _due(cfg.checkpoint_every, frames, frames - b.frames_per_chunk):
                 save(chunk)
             bar.update(b.frames_per_chunk)
@@ -694,6 +706,11 @@ def main(argv=None) -> str:
     ckpt.close()
     if tb is not None:
         tb.close()
+    if diverged and chunk < n_chunks:
+        raise SystemExit(f"error: the losses of seed{'s' * (len(diverged) > 1)} {', '.join(map(str, diverged))} were NaN/inf in every update "
+                         f"of {args.max_nonfinite_chunks} consecutive chunks (metrics.jsonl: nonfinite_updates == "
+                         f"updates); stopped after chunk {chunk}, checkpointed: --resume --logdir={run_dir} "
+                         f"continues it (--max_nonfinite_chunks=0 never stops)")
     if stop.signum is not None:
         if chunk < n_chunks:
             print(f"stopped by signal {stop.signum} after chunk {chunk}; resume with "

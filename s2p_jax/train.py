@@ -70,6 +70,9 @@ class EnvFns:
     # Optional rng -> state: how evaluation envs start (e.g. without, or at full, domain
     # randomisation). None: `reset` (at frames 0 if reset_takes_frames).
     eval_reset: Callable | None = None
+    # Optional state -> bool: the episode ended in a physics blow-up (the env parks such a
+    # state and ends the episode); counted per chunk as `train_blowups`.
+    blowup: Callable | None = None
 
 
 SEED_UPDATES = ("vmap", "map")
@@ -157,6 +160,7 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
     else:
         v_eval_reset = lambda keys: v_reset(keys, jnp.zeros((), jnp.int32))   # noqa: E731
     v_success = jax.vmap(env.success)
+    v_blowup = jax.vmap(env.blowup) if env.blowup is not None else (lambda e: jnp.zeros(e.done.shape, bool))
     a_max = max(env.action_dims)
 
     def _switch_step(state, stream, action):
@@ -230,6 +234,7 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
         steps = jnp.sum(jnp.where(last, 0, e.frames - start.frames))
         stats = dict(ep_return_sum=jnp.sum(jnp.where(ended, ret, 0.0)),
                      episodes=jnp.sum(ended), successes=jnp.sum(success),
+                     blowups=jnp.sum(ended & v_blowup(e)),
                      reward_sum=jnp.sum(slot["reward"]), active=jnp.sum(~last))
         s = s.replace(replay=rb, env=new_env, rng=rng, frames=s.frames + steps,
                       ep_return=jnp.where(ended, 0.0, ret))
@@ -274,7 +279,15 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
                "train_success": stats["successes"].sum(0) / jnp.maximum(eps, 1),
                "train_episodes": eps,
                "train_reward": stats["reward_sum"].sum(0) / jnp.maximum(stats["active"].sum(0), 1),
-               "updates": upd * config.updates_per_iter}
+               "updates": upd * config.updates_per_iter,
+               "train_blowups": stats["blowups"].sum(0)}
+        # updates of rounds (one vector step's utd * num_envs) whose metrics had a NaN / inf:
+        # the chunk's mean of such a metric is non-finite too (written null), this tells it apart
+        # from "no update yet" (updates == 0)
+        bad = jnp.zeros(stats["updated"].shape, bool)
+        for v in m.values():
+            bad = bad | ~jnp.all(jnp.isfinite(v).reshape(v.shape[:2] + (-1,)), -1)
+        out["nonfinite_updates"] = (bad & stats["updated"]).sum(0) * config.updates_per_iter
         w = stats["updated"].astype(jnp.float32)
         for k, v in m.items():
             out[k] = (v * w).sum(0) / jnp.maximum(w.sum(0), 1.0)

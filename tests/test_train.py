@@ -333,3 +333,40 @@ def test_eval_reports_final_state_diagnostics_and_max_stage():
         assert 0.0 <= m[f"eval_action_sat_{i}"] <= 1.0 and 0.0 <= m[f"eval_action_abs_{i}"] <= 1.0
     assert "eval_action_abs_5" not in m
     assert video.shape[1] == 1 + 2 * ENV.decisions_per_episode
+
+
+def test_blowups_and_nonfinite_losses_are_counted():
+    """train_blowups counts the chunk's episodes that ended in a blow-up (here: every
+    episode that ended without success); nonfinite_updates the updates whose metrics
+    were NaN / inf, so a null loss in metrics.jsonl is told apart from "no update yet"."""
+    import types
+    from experiments import run
+
+    def nan_update_many(state, replay, rng, step, num_updates):
+        state, m = common.update_many(state, replay, rng, step, num_updates)
+        return state, {**m, "critic_loss": m["critic_loss"] * jnp.nan}
+
+    agent = types.SimpleNamespace(init=common.init, act=common.act, update_many=nan_update_many)
+    env = dataclasses.replace(ENV, blowup=lambda s: ~s.succ)
+    init, run_chunk, _ = train.make_train(env, agent, SPEC, TCFG)
+    st = jax.jit(init)(train.seed_keys(0, 2))
+    streaks, total_eps = [0, 0], 0
+    for chunk in range(3):
+        st, m = run_chunk(st)
+        m = _host(m)
+        eps, succ = m["train_episodes"], np.rint(m["train_success"] * m["train_episodes"])
+        np.testing.assert_array_equal(m["train_blowups"], eps - succ)
+        total_eps += int(eps.sum())
+        np.testing.assert_array_equal(m["nonfinite_updates"], m["updates"])   # every update NaN
+        assert np.isnan(m["critic_loss"][m["updates"] > 0]).all()
+        streaks = run.nonfinite_streaks(streaks, m["updates"], m["nonfinite_updates"])
+        assert streaks == ([0, 0] if chunk == 0 else [chunk, chunk])       # chunk 0: warm-up, no updates
+    assert total_eps > 0
+    assert run.nonfinite_streaks([2, 2], [8, 8], [8, 4]) == [3, 0]          # one finite round resets
+    # the plain env counts none, and finite updates count no non-finite ones
+    init, run_chunk, _ = train.make_train(ENV, common, SPEC, TCFG)
+    st = jax.jit(init)(train.seed_keys(0, 2))
+    for _ in range(2):
+        st, m = run_chunk(st)
+    m = _host(m)
+    assert (m["train_blowups"] == 0).all() and (m["nonfinite_updates"] == 0).all() and (m["updates"] > 0).all()

@@ -238,3 +238,45 @@ def test_seed_updates_auto_picks_map_for_cudnn_convs_on_one_device(tmp_path):
     assert cfg.seed_updates == "map"
     cfg, _ = run.resolve(TINY + ["--num_seeds=3", f"--logdir={tmp_path}/b"])
     assert cfg.seed_updates == "vmap"
+
+
+def test_nonfinite_losses_stop_the_run_resumably(runs, tmp_path, monkeypatch):
+    """Losses that stay NaN for --max_nonfinite_chunks chunks stop the run with one line,
+    after a checkpoint; metrics.jsonl counts them (nonfinite_updates) and the blow-ups
+    (train_blowups), so a NaN loss's null is not "no update yet"."""
+    import numpy as np
+    lines = _lines(runs["full"])
+    assert all(x["nonfinite_updates"] == 0 and x["train_blowups"] >= 0 for x in lines[1:])
+    real_fn = run.Built.fn
+
+    def nan_chunks(self, name):              # the compiled chunk, with its losses made NaN
+        fn = real_fn(self, name)
+        if name != "run_chunk":
+            return fn
+
+        def chunk(state):
+            state, m = fn(state)
+            m = {k: np.asarray(v) for k, v in m.items()}
+            m["critic_loss"] = m["critic_loss"] * np.nan
+            m["nonfinite_updates"] = m["updates"].copy()
+            return state, m
+        return chunk
+    monkeypatch.setattr(run.Built, "fn", nan_chunks)
+    d = tmp_path / "nan"
+    with pytest.raises(SystemExit) as e:
+        run.main(TINY + [f"--logdir={d}", "--max_nonfinite_chunks=2"])
+    msg = str(e.value.code)
+    assert msg.startswith("error: the losses of seed 0 were NaN/inf in every update of 2 consecutive chunks")
+    first = min(x["chunk"] for x in lines if x["chunk"] > 0 and x["updates"] > 0)   # after the warm-up
+    stop_at = first + 1
+    assert stop_at < 4 and f"stopped after chunk {stop_at}" in msg and "\n" not in msg, msg
+    got = _lines(d)
+    assert [x["chunk"] for x in got] == list(range(stop_at + 1))
+    for x in got[1:]:
+        assert x["critic_loss"] is None and x["nonfinite_updates"] == x["updates"], x
+    assert got[stop_at]["updates"] > 0
+    steps = sorted(int(s) for s in os.listdir(d / "checkpoints") if s.isdigit())
+    assert steps[-1] == stop_at                                              # resumable where it stopped
+    monkeypatch.setattr(run.Built, "fn", real_fn)
+    run.main(["--resume", f"--logdir={d}", "--no_progress"])                  # finite again: completes
+    assert [x["chunk"] for x in _lines(d)] == [0, 1, 2, 3, 4]
