@@ -719,6 +719,8 @@ def check_args(args) -> None:
         validate.task(args.task)
     elif not args.run_dir:
         raise validate.UsageError("RUN_DIR missing (or pass --untrained)")
+    elif not os.path.isdir(args.run_dir):                  # as load_policy says it, before the bind
+        raise validate.UsageError(f"no run directory {os.path.abspath(args.run_dir)}")
 
 
 def bind(args) -> PolicyServer:

@@ -154,3 +154,8 @@ def test_action_repeat_runs_the_primitive_n_times_and_sums_reward():
     np.testing.assert_allclose(float(r.reward), float(s1.reward) + float(s2.reward), rtol=1e-5)
     # the stack is pushed once per primitive, not per repeat
     np.testing.assert_array_equal(np.asarray(r.obs)[:2], np.asarray(s0.obs)[1:])
+
+
+def test_oracle_checks_the_scheme_names_before_importing_mujoco():
+    from experiments import oracle
+    assert oracle.SCHEME_NAMES == wrappers.SCHEME_NAMES      # its copy, for a flag check without MuJoCo
