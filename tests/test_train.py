@@ -284,8 +284,10 @@ def test_plot_pools_seeds_per_task_and_method(tmp_path):
 
 @pytest.mark.parametrize("preset", ["default", "smoke", "shaped", "fig_benchmark", "fig_force", "ablation_ar",
                                     "ablation_sac"])
-def test_presets_resolve_and_validate(preset, tmp_path):
-    from experiments import presets, run
+def test_presets_resolve_and_validate(preset, tmp_path, monkeypatch):
+    from experiments import presets, run, validate
+    # GPU configs: their replay is checked against the GPU's memory there, not this host's
+    monkeypatch.setattr(validate, "host_memory_available", lambda: None)
     cfg, _ = run.resolve([f"--preset={preset}", f"--logdir={tmp_path}/r"])
     assert cfg.preset == preset
     if preset == "default":
