@@ -161,6 +161,7 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "videos": (int, "eval points that write a wrist-camera GIF"),
 }
 DR_CURRICULUM_FLAGS = ("dr_start_frames", "dr_ramp_frames")
+MAX_NONFINITE_CHUNKS = 3
 
 
 def _bool(v: str) -> bool:
@@ -173,7 +174,7 @@ def _bool(v: str) -> bool:
 
 def _parser() -> argparse.ArgumentParser:
     gpu, smoke = presets.resolve("default"), presets.resolve("smoke")
-    p = argparse.ArgumentParser(
+    p = validate.Parser(
         prog="python -m experiments.run",
         description="Train S2P or a baseline on an MJX peg-in-hole task. Without --preset: the "
                     "paper's config ('default') on GPU, the 'smoke' config on CPU.",
@@ -195,6 +196,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--stop_after_chunks", type=int, default=None,
                    help="checkpoint and stop after this many chunks of this invocation (tests)")
     p.add_argument("--no_progress", action="store_true", help="no tqdm progress bar")
+    p.add_argument("--max_nonfinite_chunks", type=int, default=MAX_NONFINITE_CHUNKS,
+                   help="stop (checkpointed, resumable) when a seed's losses were NaN/inf in every update "
+                        f"of this many consecutive chunks; 0 = never [default: {MAX_NONFINITE_CHUNKS}]")
     return p
 
 
@@ -202,17 +206,26 @@ def resolve(argv) -> tuple[RunConfig, argparse.Namespace]:
     """Parse and validate flags into a RunConfig; raises UsageError (one line) on bad input."""
     args = _parser().parse_args(argv)
     explicit = {k: v for k, v in vars(args).items() if k in FLAGS and v is not None}
+    if args.stop_after_chunks is not None:
+        validate.positive_int("stop_after_chunks", args.stop_after_chunks)
+    validate.nonnegative_int("max_nonfinite_chunks", args.max_nonfinite_chunks)
     if args.resume:
         if not args.logdir:
             raise validate.UsageError("--resume needs --logdir=RUN_DIR")
+        if os.path.exists(args.logdir) and not os.path.isdir(args.logdir):
+            raise validate.UsageError(f"--logdir={args.logdir} is a file, not a run directory")
         saved = _load_config(args.logdir)
+        validate.writable_dir("logdir", args.logdir, must_exist=True)
         for k, v in explicit.items():
             if _jsonable(saved.get(k)) != _jsonable(v):
                 raise validate.UsageError(f"--{k}={v!r} differs from the run's {saved.get(k)!r} "
                                           f"({args.logdir}/config.json); drop it to resume")
         fields = {f.name for f in dataclasses.fields(RunConfig)}
-        cfg = RunConfig(**{k: (tuple(v) if isinstance(v, list) else v)
-                           for k, v in saved.items() if k in fields})
+        try:
+            cfg = RunConfig(**{k: (tuple(v) if isinstance(v, list) else v)
+                               for k, v in saved.items() if k in fields})
+        except TypeError as e:
+            raise validate.UsageError(f"--resume: {args.logdir}/config.json is unreadable ({e})") from None
         cfg = dataclasses.replace(cfg, logdir=args.logdir)
         _validate(cfg)
         return cfg, args
@@ -234,6 +247,7 @@ def resolve(argv) -> tuple[RunConfig, argparse.Namespace]:
     if os.path.isdir(logdir) and os.listdir(logdir):
         raise validate.UsageError(f"--logdir={logdir} exists and is not empty; pass --resume to continue "
                                   f"it or choose another --logdir")
+    validate.writable_dir("logdir", logdir)
     return cfg, args
 
 
@@ -264,8 +278,11 @@ def _load_config(logdir: str) -> dict:
     try:
         with open(path) as fh:
             saved = json.load(fh)["run"]
-    except (ValueError, KeyError) as e:
-        raise validate.UsageError(f"--resume: {path} is unreadable ({e})") from None
+    except (ValueError, KeyError, TypeError, OSError) as e:
+        raise validate.UsageError(f"--resume: {path} is unreadable ({type(e).__name__}: {e})") from None
+    if not isinstance(saved, dict):
+        raise validate.UsageError(f"--resume: {path} is unreadable (its 'run' is a {type(saved).__name__}, "
+                                  f"not an object)")
     # runs saved before the field existed stored unpadded replay frames
     saved.setdefault("augment_at_gather", False)
     saved.setdefault("complete_dist_mm", 1.0)   # runs saved before the option: the paper's eps_f
@@ -286,6 +303,7 @@ def _validate(cfg: RunConfig) -> None:
         validate.positive_int(name, getattr(cfg, name))
     for name in ("warmup_frames", "num_expl_steps", "videos", "dr_start_frames", "dr_ramp_frames"):
         validate.nonnegative_int(name, getattr(cfg, name))
+    validate.seed(cfg.seed, cfg.num_seeds)
     validate.num_envs(cfg.num_envs, 1 if ndev == 1 or cfg.num_seeds % ndev == 0 else ndev)
     validate.nonnegative_float("reach_orientation_scale", cfg.reach_orientation_scale)
     validate.float_range("complete_dist_mm", cfg.complete_dist_mm, 0.1, 10.0)
@@ -310,7 +328,11 @@ def _validate(cfg: RunConfig) -> None:
     spec = _spec(cfg, scheme)
     share = max(1, cfg.num_envs * cfg.num_seeds // ndev)
     try:
-        replay_lib.check_fits(spec.replay_config(share, _capacity(cfg, scheme)))
+        if jax.default_backend() == "cpu":     # CPU devices share the host's memory: all seeds' buffers
+            replay_lib.check_fits(spec.replay_config(cfg.num_envs * cfg.num_seeds, _capacity(cfg, scheme)),
+                                  available=validate.host_memory_available())
+        else:
+            replay_lib.check_fits(spec.replay_config(share, _capacity(cfg, scheme)))
     except MemoryError as e:
         raise validate.UsageError(str(e)) from None
 
@@ -418,7 +440,8 @@ def build(cfg: RunConfig) -> Built:
                                 "lateral_mm": 1e3 * st.env.metrics["lateral"],
                                 "orientation_err_deg": jnp.degrees(st.env.metrics["orientation_error"])},
         stage_names=env_lib.STAGES,
-        reset_takes_frames=cfg.domain_randomization, eval_reset=eval_reset)
+        reset_takes_frames=cfg.domain_randomization, eval_reset=eval_reset,
+        blowup=lambda st: st.env.metrics["blowup"])
     spec = _spec(cfg, scheme)
     fpd = scheme.env_steps_per_decision
     tcfg = train.TrainConfig(num_envs=cfg.num_envs, num_seeds=cfg.num_seeds,
@@ -505,7 +528,12 @@ def _report_compile(futures, every: float = 30.0) -> None:
 # chunk metrics written above in their own form; every other key of run_chunk's
 # metrics is the agent's (critic_loss, ..., S2P-SAC's alpha_0, MAPLE's alpha_s, ...)
 CHUNK_KEYS = frozenset({"train_return", "train_success", "train_episodes", "env_frames",
-                        "train_reward", "updates"})
+                        "train_reward", "updates", "train_blowups", "nonfinite_updates"})
+
+
+def nonfinite_streaks(streaks: list[int], updates, nonfinite) -> list[int]:
+    """Per seed, consecutive chunks (up to this one) whose every update had non-finite metrics."""
+    return [k + 1 if int(u) > 0 and int(b) >= int(u) else 0 for k, u, b in zip(streaks, updates, nonfinite)]
 
 
 def _due(every: int, frames: int, prev: int) -> bool:
@@ -672,6 +700,8 @@ def main(argv=None) -> str:
     bar = tqdm(total=n_chunks * b.frames_per_chunk, initial=chunk * b.frames_per_chunk, unit="frame",
                disable=args.no_progress, dynamic_ncols=True, desc=f"{cfg.task}/{cfg.method}")
     done_here = 0
+    streaks = [0] * len(seeds)
+    diverged: list[int] = []
     with _Stop() as stop:
         while chunk < n_chunks:
             t0 = time.time()
@@ -689,6 +719,7 @@ def main(argv=None) -> str:
                         "train_return": _scalar(m["train_return"][i]) if m["train_episodes"][i] else None,
                         "train_success": _scalar(m["train_success"][i]) if m["train_episodes"][i] else None,
                         "train_episodes": int(m["train_episodes"][i]),
+                        "train_blowups": int(m["train_blowups"][i]),
                         "eval_success": _scalar(ev["eval_success"][i]) if ev else None,
                         "eval_return": _scalar(ev["eval_return"][i]) if ev else None,
                         **{k: _scalar(v[i]) for k, v in (ev or {}).items()
@@ -700,10 +731,13 @@ def main(argv=None) -> str:
                 updated = bool(m["updates"][i])      # learner metrics are None before the first update
                 for k in ("train_reward", "updates", *sorted(set(m) - CHUNK_KEYS)):
                     line[k] = _scalar(m[k][i]) if updated or k in ("train_reward", "updates") else None
+                line["nonfinite_updates"] = int(m["nonfinite_updates"][i])   # NaN/inf losses: null above
                 lines.append(line)
             write(lines)
-            stopping = stop.signum is not None or (args.stop_after_chunks is not None
-                                                   and done_here >= args.stop_after_chunks)
+            streaks = nonfinite_streaks(streaks, m["updates"], m["nonfinite_updates"])
+            diverged = [s for s, k in zip(seeds, streaks) if args.max_nonfinite_chunks and k >= args.max_nonfinite_chunks]
+            stopping = stop.signum is not None or bool(diverged) or (args.stop_after_chunks is not None
+                                                                     and done_here >= args.stop_after_chunks)
             if chunk == n_chunks or stopping or _due(cfg.checkpoint_every, frames, frames - b.frames_per_chunk):
                 save(chunk)
             bar.update(b.frames_per_chunk)
@@ -714,6 +748,11 @@ def main(argv=None) -> str:
     ckpt.close()
     if tb is not None:
         tb.close()
+    if diverged and chunk < n_chunks:
+        raise SystemExit(f"error: the losses of seed{'s' * (len(diverged) > 1)} {', '.join(map(str, diverged))} were NaN/inf in every update "
+                         f"of {args.max_nonfinite_chunks} consecutive chunks (metrics.jsonl: nonfinite_updates == "
+                         f"updates); stopped after chunk {chunk}, checkpointed: --resume --logdir={run_dir} "
+                         f"continues it (--max_nonfinite_chunks=0 never stops)")
     if stop.signum is not None:
         if chunk < n_chunks:
             print(f"stopped by signal {stop.signum} after chunk {chunk}; resume with "
