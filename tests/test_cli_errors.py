@@ -25,7 +25,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 LIMIT_S = 10.0
 RUN_CFG = {"preset": "smoke", "task": "square", "method": "s2p_drqv2", "seed": 0, "num_seeds": 1,
            "num_envs": 2, "frames": 160, "utd": 2, "batch_size": 16, "log_every": 40,
-           "warmup_frames": 40, "num_expl_frames": 40, "eval_every": 80, "checkpoint_every": 80,
+           "warmup_frames": 40, "num_expl_steps": 20, "eval_every": 80, "checkpoint_every": 80,
            "max_episode_steps": 20, "image_size": 16, "eval_episodes": 2, "channels": [32, 32],
            "hidden_dims": [64, 64], "feature_dim": 32, "conv_impl": "im2col", "seed_updates": "vmap"}
 METRICS = [{"frames": 0, "env_frames": 0, "seed": 0, "chunk": 0, "eval_success": 0.0, "eval_return": 1.5},
