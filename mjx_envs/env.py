@@ -72,6 +72,9 @@ class EnvConfig:
     observation: str = "pixels"      # "pixels": wrist-camera RGB; "state": privileged vector
     image_size: int = 96
     shadows: bool = False
+    # Wrist-camera mount, a key of scene.CAMERA_MOUNTS; "bracket_v1" is the first
+    # bracket, whose view the peg covers near the hole (docs/env.md, "Camera mount").
+    camera_mount: str = scene.DEFAULT_CAMERA_MOUNT
     osc: osc.OSCConfig = osc.OSCConfig()
     reward: RewardConfig = RewardConfig()
     # Ranges of the curriculum domain randomisation (mjx_envs.randomize); None: the env
@@ -81,12 +84,13 @@ class EnvConfig:
     def scene_config(self) -> scene.SceneConfig:
         return scene.SceneConfig(task=self.task, clearance=self.clearance, timestep=self.timestep,
                                  solver_iterations=self.solver_iterations,
-                                 ls_iterations=self.ls_iterations)
+                                 ls_iterations=self.ls_iterations, camera_mount=self.camera_mount)
 
     def validate(self) -> None:
         if self.task not in shapes.TASKS:
             raise ValueError(f"unknown task {self.task!r}; allowed: {', '.join(shapes.TASKS)}")
         shapes.task_geometry(self.task, self.clearance)  # raises on a bad clearance
+        scene.camera_mount(self.camera_mount)            # raises on an unknown mount
         for name in ("substeps", "max_episode_steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be a positive integer")

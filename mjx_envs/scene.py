@@ -48,6 +48,7 @@ FLANGE_OFFSET = 0.045  # attachment_site on link7
 # Robotiq 2F-85, closed (ROBOT_FACTS.md), in the gripper base frame.
 _GRIPPER_MOUNT_Z = 0.007 + 0.0038
 _GRIPPER_MASS = 1.0526
+_GRIPPER_BODY_HALF = (0.045, 0.0375, 0.055)   # the body box, from the flange face to z = 0.11
 _PAD_HALF = (0.011, 0.004, 0.009375)
 _PAD_TIP_Z = 0.164052 + 0.009375  # farthest pad point from the flange when closed
 PEG_GRIP_DEPTH = 0.004  # peg length held between the pads; the rest must fit the hole
@@ -73,6 +74,34 @@ SITE_GROUP = 4        # code-only sites, hidden from MuJoCo's own renderer too
 
 
 @dataclasses.dataclass(frozen=True)
+class CameraMount:
+    """Where the wrist camera's lens sits on the gripper and what it looks at (gripper frame, m).
+
+    The gripper frame's z is the peg axis (z = 0 at the flange face, the peg tip at
+    z = TIP_Z), x the fingers' closing direction. `aim_beyond_tip`: the camera looks at
+    the point this far past the peg tip along the axis. `style` picks the printed
+    bracket's geometry (`_add_camera_mount`).
+    """
+    lens: tuple[float, float, float]
+    aim_beyond_tip: float
+    style: str
+    doc: str
+
+
+CAMERA_MOUNTS = {
+    # The first bracket: a 37.5 mm arm beside the gripper, the D435 body level with the
+    # flange face, 85 mm off the axis, 128 mm above the tip: the peg hides the hole near
+    # contact (docs/env.md, "Camera mount").
+    "bracket_v1": CameraMount(lens=(0.0, -0.085, 0.071), aim_beyond_tip=0.02, style="v1",
+                              doc="85 mm off the axis on -y, 30 deg off the peg axis"),
+    "bracket_v2": CameraMount(lens=(-0.068, -0.068, 0.120), aim_beyond_tip=0.035, style="strut",
+                              doc="96 mm off the axis on the -x -y diagonal, 40 deg off the peg axis"),
+}
+DEFAULT_CAMERA_MOUNT = "bracket_v2"
+D435_HALF = (0.045, 0.0125, 0.0125)   # RealSense D435i housing: 90 x 25 x 25 mm
+
+
+@dataclasses.dataclass(frozen=True)
 class SceneConfig:
     """Static scene options; changing any of them builds a new model."""
     task: str = "trapezoid"
@@ -83,6 +112,7 @@ class SceneConfig:
     friction: float = 0.3
     camera_fovy: float = 42.0
     peg_mass: float = 0.05
+    camera_mount: str = DEFAULT_CAMERA_MOUNT   # a key of CAMERA_MOUNTS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,6 +162,76 @@ def _look_at_quat(pos, target, up=(0.0, 0.0, -1.0)) -> np.ndarray:
     return quat
 
 
+TIP_Z = _PAD_TIP_Z - PEG_GRIP_DEPTH + shapes.PEG_HEIGHT   # peg tip on the gripper axis
+
+
+def camera_mount(name: str) -> CameraMount:
+    """The named mount; a clear error for any other name."""
+    if name not in CAMERA_MOUNTS:
+        raise ValueError(f"camera_mount={name!r}; allowed: {', '.join(CAMERA_MOUNTS)}")
+    return CAMERA_MOUNTS[name]
+
+
+def _strut_ends(back: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(on the gripper body's side face, at the housing's back): a strut square to the axis."""
+    if not 0.0 <= back[2] <= 2 * _GRIPPER_BODY_HALF[2]:
+        raise ValueError(f"camera housing back at z={back[2]:.3f} m is beside no part of the gripper body")
+    # largest s < 1 with s * back on the body's side: where the strut meets the face
+    s = min(_GRIPPER_BODY_HALF[0] / max(abs(back[0]), 1e-9), _GRIPPER_BODY_HALF[1] / max(abs(back[1]), 1e-9))
+    if s >= 1.0:
+        raise ValueError("camera housing back is inside the gripper body")
+    return np.array([s * back[0], s * back[1], back[2]]), np.asarray(back, float)
+
+
+def mount_geometry(name: str) -> dict:
+    """Lens pose, housing and strut of a mount, in the gripper frame (m); also for docs and tests."""
+    mount = camera_mount(name)
+    lens = np.asarray(mount.lens, float)
+    quat = _look_at_quat(lens, (0.0, 0.0, TIP_Z + mount.aim_beyond_tip), up=(0.0, 0.0, -1.0))
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, quat)
+    rot = rot.reshape(3, 3)
+    out = {"lens": lens, "quat": quat, "rot": rot,
+           "off_axis_deg": float(np.degrees(np.arccos(np.clip(-rot[2, 2], -1.0, 1.0))))}
+    if mount.style == "strut":
+        half = np.asarray(D435_HALF)
+        out["body_centre"] = lens + rot @ np.array([0.0, 0.0, 0.001 + half[2]])
+        out["strut"] = _strut_ends(lens + rot @ np.array([0.0, 0.0, 0.001 + 2 * half[2]]))
+        out["bracket_length"] = float(np.linalg.norm(out["strut"][1] - out["strut"][0]))
+    return out
+
+
+def _add_camera_mount(gripper, name: str, fovy: float) -> None:
+    """The wrist camera, its D435i housing and the printed bracket holding it.
+
+    Housing and bracket are visual only (VISUAL_GROUP, no contact pair), and lie
+    outside the camera's own view, also under the randomised camera pose
+    (tests/test_camera_mount.py).
+    """
+    mount = camera_mount(name)
+    g = mount_geometry(name)
+    vis = dict(rgba=COLORS["camera"], group=VISUAL_GROUP, contype=0, conaffinity=0)
+    if mount.style == "v1":
+        cam_pos = g["lens"] + (0, 0, 0.014)   # the first bracket's geoms, unchanged
+        _box_geom(gripper, "camera_bracket_vis", (-0.006, cam_pos[1] + 0.01, 0.06), (0.006, -0.0375, 0.07),
+                  COLORS["camera"])
+        _box_geom(gripper, "camera_body_vis", cam_pos + (-0.045, -0.0125, -0.013),
+                  cam_pos + (0.045, 0.0125, -0.0), COLORS["camera"])
+    elif mount.style == "strut":
+        # Housing behind the lens, square to the view axis (lens 1 mm inside its front face);
+        # a straight printed arm, square to the peg axis, 20 mm wide and 8 mm thick, from the
+        # housing's back to the gripper body's side face.
+        gripper.add_geom(name="camera_body_vis", type=mujoco.mjtGeom.mjGEOM_BOX, pos=g["body_centre"],
+                         size=D435_HALF, quat=g["quat"], **vis)
+        a, b = g["strut"]
+        yaw = math.atan2(b[1] - a[1], b[0] - a[0])
+        gripper.add_geom(name="camera_bracket_vis", type=mujoco.mjtGeom.mjGEOM_BOX, pos=(a + b) / 2,
+                         size=(g["bracket_length"] / 2, 0.010, 0.004), quat=_yaw_quat(yaw), **vis)
+    else:
+        raise ValueError(f"camera mount style {mount.style!r}; allowed: v1, strut")
+    gripper.add_camera(name="wrist_cam", pos=g["lens"], quat=g["quat"], fovy=fovy)
+
+
 def build_spec(config: SceneConfig) -> tuple[mujoco.MjSpec, shapes.TaskGeometry]:
     geom = shapes.task_geometry(config.task, config.clearance)
     spec = mujoco.MjSpec()
@@ -178,7 +278,8 @@ def build_spec(config: SceneConfig) -> tuple[mujoco.MjSpec, shapes.TaskGeometry]
                              quat=(0.707107, 0, 0, -0.707107))
     gripper.mass, gripper.ipos, gripper.inertia = _GRIPPER_MASS, (0, 0, 0.06), (0.0025, 0.0025, 0.0012)
     gripper.explicitinertial = True
-    _box_geom(gripper, "gripper_body_vis", (-0.045, -0.0375, 0.0), (0.045, 0.0375, 0.11), COLORS["gripper"])
+    _box_geom(gripper, "gripper_body_vis", (-_GRIPPER_BODY_HALF[0], -_GRIPPER_BODY_HALF[1], 0.0),
+              (_GRIPPER_BODY_HALF[0], _GRIPPER_BODY_HALF[1], 2 * _GRIPPER_BODY_HALF[2]), COLORS["gripper"])
     half_w = geom.peg_half_extent_xy[0]
     pad_z = (_PAD_TIP_Z - 2 * _PAD_HALF[2], _PAD_TIP_Z)
     finger_x = half_w + _PAD_HALF[1]
@@ -191,17 +292,8 @@ def build_spec(config: SceneConfig) -> tuple[mujoco.MjSpec, shapes.TaskGeometry]
     _box_geom(gripper, "finger_guard", (-finger_x - _PAD_HALF[1], -_PAD_HALF[0], pad_z[0]),
               (finger_x + _PAD_HALF[1], _PAD_HALF[0], pad_z[1]), (0, 0, 0, 0), COLLISION_GROUP)
 
-    # wrist camera on a bracket beside the gripper, aimed at the peg tip
-    tip_z = _PAD_TIP_Z - PEG_GRIP_DEPTH + shapes.PEG_HEIGHT
-    cam_pos = np.array([0.0, -0.085, 0.085])
-    _box_geom(gripper, "camera_bracket_vis", (-0.006, cam_pos[1] + 0.01, 0.06), (0.006, -0.0375, 0.07),
-              COLORS["camera"])
-    _box_geom(gripper, "camera_body_vis", cam_pos + (-0.045, -0.0125, -0.013),
-              cam_pos + (0.045, 0.0125, -0.0), COLORS["camera"])
-    gripper.add_camera(name="wrist_cam", pos=cam_pos - (0, 0, 0.014),
-                       quat=_look_at_quat(cam_pos - (0, 0, 0.014), (0.0, 0.0, tip_z + 0.02),
-                                          up=(0.0, 0.0, -1.0)),
-                       fovy=config.camera_fovy)
+    tip_z = TIP_Z
+    _add_camera_mount(gripper, config.camera_mount, config.camera_fovy)
 
     # --- peg: rigid child of the gripper; peg frame z points back to the flange ---
     peg = gripper.add_body(name="peg", pos=(0, 0, tip_z), quat=(0, 1, 0, 0))

@@ -1,7 +1,10 @@
 """Wrist-camera frames over the hole: peg tip 50 / 20 / 3 mm above the hole's
 top centre (columns), yaw error 0 / 0.05 / 0.3 rad (rows), 96x96, shown 2x.
 
-    python tools/camera_frames.py [--task trapezoid] [--out docs/images/camera_height_yaw.png]
+    python tools/camera_frames.py [--task trapezoid] [--camera_mount bracket_v2]
+                                  [--out docs/images/camera_height_yaw.png]
+
+The first bracket's frames: `--camera_mount=bracket_v1 --out=docs/images/camera_height_yaw_old.png`.
 
 Evidence for docs/learning.md: what the policy can see near the hole.
 """
@@ -17,7 +20,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from mjx_envs import env as env_lib  # noqa: E402
+from mjx_envs import env as env_lib, scene  # noqa: E402
 
 HEIGHTS = (0.05, 0.02, 0.003)
 YAWS = (0.0, 0.05, 0.3)
@@ -26,9 +29,12 @@ YAWS = (0.0, 0.05, 0.3)
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="trapezoid")
+    p.add_argument("--camera_mount", default=scene.DEFAULT_CAMERA_MOUNT,
+                   help=f"one of {', '.join(scene.CAMERA_MOUNTS)}")
     p.add_argument("--out", default="docs/images/camera_height_yaw.png")
     a = p.parse_args(argv)
-    env = env_lib.PegInHole(env_lib.EnvConfig(task=a.task, observation="pixels", image_size=96))
+    env = env_lib.PegInHole(env_lib.EnvConfig(task=a.task, observation="pixels", image_size=96,
+                                              camera_mount=a.camera_mount))
     offsets = jnp.array([[0.0, 0.0, h] for _ in YAWS for h in HEIGHTS])
     yaws = jnp.array([y for y in YAWS for _ in HEIGHTS])
     imgs = np.asarray(jax.jit(jax.vmap(lambda o, y: env.state_at(o, y).obs))(offsets, yaws))
