@@ -83,6 +83,7 @@ class RunConfig:
     num_expl_frames: int = 4_000
     max_episode_steps: int = 200
     image_size: int = 96
+    camera_mount: str = "bracket_v2"   # mjx_envs.scene.DEFAULT_CAMERA_MOUNT
     channels: tuple = (32, 64, 128, 256)
     feature_dim: int = 64
     hidden_dims: tuple = (1024, 1024)
@@ -134,6 +135,8 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "num_expl_frames": (int, "frames of uniform random actions at the start"),
     "max_episode_steps": (int, "env steps per episode"),
     "image_size": (int, "wrist-camera image side in pixels"),
+    "camera_mount": (str, "wrist-camera mount (docs/env.md, 'Camera mount'): bracket_v2, or bracket_v1, "
+                     "the first bracket, whose view the peg covers near the hole"),
     "feature_dim": (int, "actor/critic trunk width"),
     "conv_impl": (str, "encoder conv: xla (GPU), im2col (fast in lax.scan on CPU) or im2col_first (first layer as a patch matmul, xla after it; slower on an H100: 5.85 vs 4.00 ms per S2P update)"),
     "conv_dtype": (str, "encoder conv compute dtype: float32 (the paper) or bfloat16 (faster on GPU; "
@@ -264,6 +267,7 @@ def _load_config(logdir: str) -> dict:
     # runs saved before the field existed stored unpadded replay frames
     saved.setdefault("augment_at_gather", False)
     saved.setdefault("complete_dist_mm", 1.0)   # runs saved before the option: the paper's eps_f
+    saved.setdefault("camera_mount", "bracket_v1")   # runs saved before the option: the first bracket
     return saved
 
 
@@ -286,6 +290,8 @@ def _validate(cfg: RunConfig) -> None:
                                   f"with {ndev} devices use vmap (seeds are sharded across them)")
     validate.choice("conv_dtype", cfg.conv_dtype, ("float32", "bfloat16"))
     validate.int_range("image_size", cfg.image_size, 8, 512)
+    from mjx_envs import scene
+    validate.choice("camera_mount", cfg.camera_mount, tuple(scene.CAMERA_MOUNTS))
     for name in ("domain_randomization", "eval_domain_randomization"):
         if not isinstance(getattr(cfg, name), bool):
             raise validate.UsageError(f"--{name}={getattr(cfg, name)!r}; allowed: true, false")
@@ -372,7 +378,7 @@ def build(cfg: RunConfig) -> Built:
     from mjx_envs import env as env_lib, wrappers
     scheme = _scheme(cfg)
     env = env_lib.PegInHole(env_lib.EnvConfig(
-        task=cfg.task, observation="pixels", image_size=cfg.image_size,
+        task=cfg.task, observation="pixels", image_size=cfg.image_size, camera_mount=cfg.camera_mount,
         max_episode_steps=cfg.max_episode_steps,
         reward=env_lib.RewardConfig(force_penalty=cfg.force_penalty,
                                     reach_orientation_scale=cfg.reach_orientation_scale,

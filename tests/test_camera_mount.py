@@ -94,3 +94,19 @@ def test_mount_option_and_its_errors():
         env_lib.EnvConfig(camera_mount="wide").validate()
     with pytest.raises(ValueError, match="allowed: bracket_v1, bracket_v2"):
         scene.build_model(scene.SceneConfig(camera_mount="wide"))
+
+
+def test_run_flag_and_resume_of_runs_saved_before_it(tmp_path):
+    import json
+    from experiments import run, validate
+    assert run.RunConfig.__dataclass_fields__["camera_mount"].default == scene.DEFAULT_CAMERA_MOUNT
+    cfg, _ = run.resolve(["--preset=smoke", "--camera_mount=bracket_v1", f"--logdir={tmp_path / 'a'}"])
+    assert cfg.camera_mount == "bracket_v1"
+    with pytest.raises(validate.UsageError, match="--camera_mount='wide'; allowed: bracket_v1, bracket_v2"):
+        run.resolve(["--preset=smoke", "--camera_mount=wide", f"--logdir={tmp_path / 'b'}"])
+    old = dataclasses.asdict(run.RunConfig(preset="smoke"))
+    del old["camera_mount"]   # a config.json written before the option
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "config.json").write_text(json.dumps({"run": old}))
+    cfg, _ = run.resolve(["--resume", f"--logdir={tmp_path / 'c'}"])
+    assert cfg.camera_mount == "bracket_v1"

@@ -131,12 +131,29 @@ def count(model, info, tables, heights_mm=HEIGHTS_MM, yaws=YAWS, band=BAND, xy_m
     walls = _geom_ids(model, "hole_wall_")
     fixture = walls + _geom_ids(model, "fixture_floor")
     rim = in_band & np.isin(seg, walls)
+    mouth = in_hole & np.isin(seg, fixture)
     shape = (len(heights_mm), len(yaws))
     s = tables.height
     return {"rim": rim.sum(-1).reshape(shape), "band": in_band.sum(-1).reshape(shape),
-            "mouth": (in_hole & np.isin(seg, fixture)).sum(-1).reshape(shape),
-            "images": img.reshape(*shape, s, s, 3), "rim_mask": rim.reshape(*shape, s, s),
+            "mouth": mouth.sum(-1).reshape(shape), "images": img.reshape(*shape, s, s, 3),
+            "rim_mask": rim.reshape(*shape, s, s), "mouth_mask": mouth.reshape(*shape, s, s),
             "seg": seg.reshape(*shape, s, s)}
+
+
+def overlay(results, yaw_index) -> np.ndarray:
+    """One row per result: its frames at `yaw_index` over the heights, each beside a copy
+    with rim pixels magenta and mouth pixels green (uint8)."""
+    rows = []
+    for r in results:
+        cells = []
+        for img, rim, mouth in zip(r["images"][:, yaw_index], r["rim_mask"][:, yaw_index],
+                                   r["mouth_mask"][:, yaw_index]):
+            marked = img.copy()
+            marked[rim], marked[mouth] = (255, 0, 255), (0, 220, 0)
+            cells += [img, marked, np.full((img.shape[0], 4, 3), 255, np.uint8)]
+        rows += [np.concatenate(cells[:-1], 1), np.full((4, sum(c.shape[1] for c in cells[:-1]), 3), 255,
+                                                        np.uint8)]
+    return np.concatenate(rows[:-1], 0)
 
 
 def _floats(text):
@@ -150,6 +167,8 @@ def main(argv=None):
     p.add_argument("--heights_mm", type=_floats, default=HEIGHTS_MM)
     p.add_argument("--yaws", type=_floats, default=YAWS)
     p.add_argument("--per_yaw", action="store_true", help="one row per yaw, not min / mean over yaws")
+    p.add_argument("--out", default="", help="PNG: per mount (rows), the frames at the yaw nearest 0 "
+                   "over the heights, each beside its rim (magenta) and mouth (green) pixels; first task")
     a = p.parse_args(argv)
     tasks = a.task.split(",")
     for task in tasks:
@@ -162,9 +181,12 @@ def main(argv=None):
     print(f"rim / band / mouth pixels of 96x96, yaws {', '.join(f'{y:g}' for y in a.yaws)} rad, "
           f"band {BAND * 1e3:g} mm")
     heads = "".join(f" | {h:g} mm rim band mouth" for h in a.heights_mm)
+    shown = []
     for task in tasks:
         for mount in mounts:
             r = measure(task, mount, a.heights_mm, a.yaws)
+            if task == tasks[0]:
+                shown.append(r)
             rows = ([(f"yaw {y:+.2f}", lambda k, i, j=j: f"{r[k][i, j]}") for j, y in enumerate(a.yaws)]
                     if a.per_yaw else
                     [("min", lambda k, i: f"{r[k][i].min()}"), ("mean", lambda k, i: f"{r[k][i].mean():.0f}")])
@@ -172,6 +194,11 @@ def main(argv=None):
             for name, cell in rows:
                 print(f"  {name:9s}" + "".join(f" | {cell('rim', i):>9s} {cell('band', i):>4s} "
                                                 f"{cell('mouth', i):>5s}" for i in range(len(a.heights_mm))))
+    if a.out:
+        from PIL import Image
+        grid = overlay(shown, int(np.argmin(np.abs(np.asarray(a.yaws)))))
+        Image.fromarray(grid).resize((2 * grid.shape[1], 2 * grid.shape[0]), Image.NEAREST).save(a.out)
+        print(a.out)
 
 
 if __name__ == "__main__":
