@@ -77,25 +77,24 @@ SITE_GROUP = 4        # code-only sites, hidden from MuJoCo's own renderer too
 class CameraMount:
     """Where the wrist camera's lens sits on the gripper and what it looks at (gripper frame, m).
 
-    The gripper frame's z is the peg axis (z = 0 at the flange face, the peg tip at
-    z = TIP_Z), x the fingers' closing direction. `aim_beyond_tip`: the camera looks at
-    the point this far past the peg tip along the axis. `style` picks the printed
-    bracket's geometry (`_add_camera_mount`).
+    The gripper frame's z is the peg axis (z = 0 at the gripper's base on the flange,
+    the peg tip at z = TIP_Z), x the fingers' closing direction. `aim_beyond_tip`: the
+    camera looks at the point this far past the peg tip along the axis. `style` picks
+    the printed bracket's geometry (`_add_camera_mount`).
     """
     lens: tuple[float, float, float]
     aim_beyond_tip: float
     style: str
-    doc: str
 
 
 CAMERA_MOUNTS = {
-    # The first bracket: a 37.5 mm arm beside the gripper, the D435 body level with the
-    # flange face, 85 mm off the axis, 128 mm above the tip: the peg hides the hole near
-    # contact (docs/env.md, "Camera mount").
-    "bracket_v1": CameraMount(lens=(0.0, -0.085, 0.071), aim_beyond_tip=0.02, style="v1",
-                              doc="85 mm off the axis on -y, 30 deg off the peg axis"),
-    "bracket_v2": CameraMount(lens=(-0.068, -0.068, 0.120), aim_beyond_tip=0.035, style="strut",
-                              doc="96 mm off the axis on the -x -y diagonal, 40 deg off the peg axis"),
+    # The first bracket: a 37.5 mm arm beside the gripper body, the housing square to the
+    # gripper axis, the lens 85 mm off the axis and 128 mm above the tip; near contact the
+    # peg hides the hole's opening (docs/env.md, "Camera mount").
+    "bracket_v1": CameraMount(lens=(0.0, -0.085, 0.071), aim_beyond_tip=0.02, style="v1"),
+    # Nearer, aimed lower, more oblique and on the diagonal, so that the hole's two near
+    # edges and more of its opening stay in view beside the peg (docs/env.md, "Camera mount").
+    "bracket_v2": CameraMount(lens=(-0.068, -0.068, 0.120), aim_beyond_tip=0.035, style="strut"),
 }
 DEFAULT_CAMERA_MOUNT = "bracket_v2"
 D435_HALF = (0.045, 0.0125, 0.0125)   # RealSense D435i housing: 90 x 25 x 25 mm
@@ -176,7 +175,7 @@ def _strut_ends(back: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(on the gripper body's side face, at the housing's back): a strut square to the axis."""
     if not 0.0 <= back[2] <= 2 * _GRIPPER_BODY_HALF[2]:
         raise ValueError(f"camera housing back at z={back[2]:.3f} m is beside no part of the gripper body")
-    # largest s < 1 with s * back on the body's side: where the strut meets the face
+    # s * back leaves the body's box at this s: where the strut meets the side face
     s = min(_GRIPPER_BODY_HALF[0] / max(abs(back[0]), 1e-9), _GRIPPER_BODY_HALF[1] / max(abs(back[1]), 1e-9))
     if s >= 1.0:
         raise ValueError("camera housing back is inside the gripper body")
@@ -218,7 +217,7 @@ def _add_camera_mount(gripper, name: str, fovy: float) -> None:
         _box_geom(gripper, "camera_body_vis", cam_pos + (-0.045, -0.0125, -0.013),
                   cam_pos + (0.045, 0.0125, -0.0), COLORS["camera"])
     elif mount.style == "strut":
-        # Housing behind the lens, square to the view axis (lens 1 mm inside its front face);
+        # Housing behind the lens, square to the view axis, its front face 1 mm behind the lens;
         # a straight printed arm, square to the peg axis, 20 mm wide and 8 mm thick, from the
         # housing's back to the gripper body's side face.
         gripper.add_geom(name="camera_body_vis", type=mujoco.mjtGeom.mjGEOM_BOX, pos=g["body_centre"],
@@ -292,11 +291,10 @@ def build_spec(config: SceneConfig) -> tuple[mujoco.MjSpec, shapes.TaskGeometry]
     _box_geom(gripper, "finger_guard", (-finger_x - _PAD_HALF[1], -_PAD_HALF[0], pad_z[0]),
               (finger_x + _PAD_HALF[1], _PAD_HALF[0], pad_z[1]), (0, 0, 0, 0), COLLISION_GROUP)
 
-    tip_z = TIP_Z
     _add_camera_mount(gripper, config.camera_mount, config.camera_fovy)
 
     # --- peg: rigid child of the gripper; peg frame z points back to the flange ---
-    peg = gripper.add_body(name="peg", pos=(0, 0, tip_z), quat=(0, 1, 0, 0))
+    peg = gripper.add_body(name="peg", pos=(0, 0, TIP_Z), quat=(0, 1, 0, 0))
     peg.mass = config.peg_mass
     peg.ipos = (0, 0, shapes.PEG_HEIGHT / 2)
     peg.inertia = (1e-5, 1e-5, 1e-5)
