@@ -496,6 +496,11 @@ def precompile(b: Built, cfg: RunConfig) -> None:
     if b.compiled or b.shardings is not None or os.environ.get("S2P_JAX_SERIAL_COMPILE") == "1":
         return
     from concurrent.futures import ThreadPoolExecutor
+    t0 = time.time()
+    guess = _COLD_COMPILE["cpu" if jax.default_backend() == "cpu" else "gpu"]
+    print(f"tracing and compiling the training programs (init, evaluate, run_chunk): {guess} on a "
+          f"first run; cached in {compile_cache.cache_dir()}, a rerun of this config loads them in "
+          f"seconds", file=sys.stderr, flush=True)
     keys = train.seed_keys(cfg.seed, cfg.num_seeds)
     state = jax.eval_shape(b.init, keys)
     eval_keys = jax.eval_shape(lambda: train.eval_keys(cfg.seed, cfg.num_seeds, 0))
@@ -503,7 +508,7 @@ def precompile(b: Built, cfg: RunConfig) -> None:
                "run_chunk": b.run_chunk.lower(state)}
     with ThreadPoolExecutor(len(lowered)) as pool:
         futures = {k: pool.submit(low.compile) for k, low in lowered.items()}
-        _report_compile(futures)
+        _report_compile(futures, t0)
         b.compiled.update({k: f.result() for k, f in futures.items()})
 
 
@@ -512,15 +517,11 @@ def precompile(b: Built, cfg: RunConfig) -> None:
 _COLD_COMPILE = {"cpu": "about 3 minutes on 2 CPU cores", "gpu": "about 2 minutes"}
 
 
-def _report_compile(futures, every: float = 30.0) -> None:
-    """Say what the silent minutes are: the compile, its rough length, the cache; then a
-    line every `every` s until it is done (stderr, so metrics on stdout stay clean)."""
+def _report_compile(futures, t0: float, every: float = 30.0) -> None:
+    """A line every `every` s until the compiles are done, then their time since `t0`
+    (stderr, so metrics on stdout stay clean): the silent minutes are visibly the compile."""
     import concurrent.futures as cf
-    t0, backend = time.time(), jax.default_backend()
-    guess = _COLD_COMPILE["cpu" if backend == "cpu" else "gpu"]
-    print(f"compiling the training programs (init, evaluate, run_chunk): {guess} on a first run; "
-          f"cached in {compile_cache.cache_dir()}, a rerun of this config loads them in seconds",
-          file=sys.stderr, flush=True)
+    print(f"  traced in {time.time() - t0:.0f} s; compiling", file=sys.stderr, flush=True)
     pending = set(futures.values())
     while pending:
         _, pending = cf.wait(pending, timeout=every)
