@@ -36,7 +36,7 @@ for s in $sections; do
     cmdbuf)  # issue 24: S2P update (128 per scan, the loop's count) under XLA's command-buffer settings
       for f in "" "--xla_gpu_enable_command_buffer=" \
                "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"; do
-        echo "== learner, XLA_FLAGS='$f'"
+        echo "== learner, XLA_FLAGS='$f' ($(date +%T))"
         XLA_FLAGS="$f" XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 150 python -m experiments.bench learner \
           --agents s2p --updates 128 --no_flops 2>&1 | grep -v warp | tail -4
       done ;;
