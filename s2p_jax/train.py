@@ -70,6 +70,9 @@ class EnvFns:
     # Optional rng -> state: how evaluation envs start (e.g. without, or at full, domain
     # randomisation). None: `reset` (at frames 0 if reset_takes_frames).
     eval_reset: Callable | None = None
+    # Optional state -> uint8 (H, W, 3): a second view of eval env 0 at each decision
+    # (e.g. a third-person camera); evaluate's video is then (obs frames, these frames).
+    video_frame: Callable | None = None
 
 
 SEED_UPDATES = ("vmap", "map")
@@ -201,8 +204,18 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
                          frames=jnp.zeros((), jnp.int32), ep_return=jnp.zeros((n,), jnp.float32))
 
     def init(keys) -> TrainState:
-        """keys: (num_seeds, 2) uint32 PRNG keys, one per seed."""
-        return TrainState(seeds=jax.vmap(init_seed)(keys), iteration=jnp.zeros((), jnp.int32))
+        """keys: (num_seeds, 2) uint32 PRNG keys, one per seed.
+
+        lax.map, not vmap, over seeds: the agents' orthogonal inits are LAPACK QR
+        custom calls, and a batched one (vmapped seeds) fans its batch out into the
+        XLA:CPU intra-op pool it runs on, then blocks until the parts finish. The
+        thunk executor runs the independent layer inits concurrently, so on a 2-core
+        host both pool workers block in such a QR and the parts never run: a
+        deadlock at 0% CPU (seen as a hang at the first evaluation, which waits for
+        init's output; tests/test_train_run.py runs 2 seeds on the MJX env).
+        Mapped, each QR has batch 1 and runs inline. Same values either way.
+        """
+        return TrainState(seeds=jax.lax.map(init_seed, keys), iteration=jnp.zeros((), jnp.int32))
 
     # ---------------------------------------------------------------- collect
 
@@ -294,7 +307,7 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
 
     def eval_seed(agent_state, key):
         """Deterministic policy, one full episode per eval env; video of env 0."""
-        e = v_eval_reset(jax.random.split(key, config.eval_episodes))
+        e = e0 = v_eval_reset(jax.random.split(key, config.eval_episodes))
         z = jnp.zeros((config.eval_episodes,))
         diag = jax.vmap(env.diagnostics) if env.diagnostics is not None else (lambda _: {})
         stage = lambda e: diag(e).get("stage", z)
@@ -308,15 +321,22 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
             w = alive[:, None].astype(jnp.float32)
             ret = ret + jnp.where(alive, e.reward, 0.0)
             succ = succ | (alive & e.done & v_success(e))
+            shot = after[:, 0] if env.video_frame is None else (after[:, 0], view(e))
             return (e, ret, succ, jnp.maximum(top, stage(e)), act_abs + (w * a).sum(0),
-                    act_sat + (w * (a > 0.99)).sum(0), n + w.sum()), after[:, 0]
+                    act_sat + (w * (a > 0.99)).sum(0), n + w.sum()), shot
 
+        view = lambda e: env.video_frame(jax.tree.map(lambda x: x[0], e))   # noqa: E731  (env 0)
         first = e.obs[0, -1]
         zero_a = jnp.zeros((sum(env.action_dims),))
         carry = (e, z, z.astype(bool), stage(e), zero_a, zero_a, jnp.zeros(()))
         (e, ret, succ, top, act_abs, act_sat, n), shots = jax.lax.scan(
             decision, carry, None, length=env.decisions_per_episode)
-        video = jnp.concatenate([first[None], shots.reshape((-1, *first.shape))])
+        if env.video_frame is None:
+            video = jnp.concatenate([first[None], shots.reshape((-1, *first.shape))])
+        else:
+            obs_shots, views = shots
+            video = (jnp.concatenate([first[None], obs_shots.reshape((-1, *first.shape))]),
+                     jnp.concatenate([view(e0)[None], views]))
         final = diag(e)
         # The deterministic policy's |action| per component (concatenated streams) and the
         # fraction of decisions where it saturates (|a| > 0.99), over live decisions.
@@ -332,7 +352,8 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
 
     @jax.jit
     def evaluate(agent_state, keys):
-        """agent_state and keys with a leading seed axis -> (metrics per seed, videos)."""
+        """agent_state and keys with a leading seed axis -> (metrics per seed, videos);
+        videos is (wrist, view) when env.video_frame is set."""
         return jax.vmap(eval_seed)(agent_state, keys)
 
     return init, run_chunk, evaluate
