@@ -366,3 +366,91 @@ class PegInHole:
         return {"success": ds2 <= self.config.reward.complete_dist, "stage": self.stage(data),
                 "contact_force": jnp.linalg.norm(force), "depth": depth, "ds1": ds1, "ds2": ds2,
                 "lateral": lateral, "orientation_error": angle, "blowup": blowup, "penetration": penetration}
+
+    # ----- registry-style facts and views (MuJoCo Playground's names) -----
+    @property
+    def action_size(self) -> int:
+        """Length of the action: the 4-DOF command (a_x, a_y, a_z, a_r)."""
+        return 4
+
+    @property
+    def observation_size(self):
+        """(H, W, 3) uint8 wrist-camera frame with pixels, else the state vector's length."""
+        if self.render_tables is not None:
+            return (self.config.image_size, self.config.image_size, 3)
+        return int(jax.eval_shape(self.state_obs, jax.eval_shape(mjx.make_data, self.mjx_model)).shape[0])
+
+    def camera_tables(self, camera: str | int = "scene", height: int | None = None,
+                      width: int | None = None) -> render.RenderTables:
+        """Render tables of a camera: "wrist" (the observation's), "scene" (fixed third
+        person, mjx_envs.scene) or a model camera name / id; memoised per size."""
+        name = CAMERAS.get(camera, camera) if isinstance(camera, str) else camera
+        if isinstance(name, str) and mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_CAMERA, name) < 0:
+            raise ValueError(f"unknown camera {camera!r}; allowed: {', '.join(CAMERAS)} or a model camera")
+        if not isinstance(name, str) and not 0 <= int(name) < self.mj_model.ncam:
+            raise ValueError(f"camera id {camera!r} not in [0, {self.mj_model.ncam})")
+        size = self.config.image_size
+        key = (name, int(height or size), int(width or height or size))
+        cache = self.__dict__.setdefault("_camera_tables", {})
+        if key not in cache:
+            if self.render_tables is not None and key == ("wrist_cam", size, size):
+                cache[key] = self.render_tables
+            else:
+                cache[key] = render.build_render_tables(self.mj_model, key[0], key[1], key[2],
+                                                        shadows=self.config.shadows)
+        return cache[key]
+
+    def render_one(self, state: State, camera: str | int = "scene", size: int | None = None,
+                   width: int | None = None) -> jax.Array:
+        """uint8 (H, W, 3) frame of ONE env state from `camera` (jittable; vmap over envs).
+
+        The wrist camera keeps the state's render params (its randomised pose
+        jitter included); another camera takes the state's colours and light
+        but its own pose and field of view.
+        """
+        tables = self.camera_tables(camera, size, width)
+        params = state.info.get("render_params")
+        if params is None:
+            params = render.default_render_params(tables)
+        elif self.render_tables is None or tables.cam_id != self.render_tables.cam_id:
+            params = dataclasses.replace(params, cam_pos=jnp.zeros(3, jnp.float32),
+                                         cam_rot=jnp.zeros(3, jnp.float32),
+                                         fovy=jnp.asarray(tables.fovy, jnp.float32))
+        return render.render(tables, params, state.data)
+
+    def render(self, states: State, camera: str | int = "scene", height: int | None = None,
+               width: int | None = None) -> np.ndarray:
+        """uint8 (..., H, W, 3) frames of states with any leading batch axes (a trajectory,
+        envs, both) from `camera` ("wrist", "scene" or a model camera); one jit per view."""
+        tables = self.camera_tables(camera, height, width)
+        batch = jnp.ndim(states.data.qpos) - 1
+        key = (tables.cam_id, tables.height, tables.width, batch)
+        jits = self.__dict__.setdefault("_render_jits", {})
+        if key not in jits:
+            fn = lambda st: self.render_one(st, camera, tables.height, tables.width)   # noqa: E731
+            for _ in range(batch):
+                fn = jax.vmap(fn)
+            jits[key] = jax.jit(fn)
+        return np.asarray(jits[key](states))
+
+
+# View names of PegInHole.render -> model cameras (mjx_envs.scene).
+CAMERAS = {"wrist": "wrist_cam", "scene": "scene_cam"}
+
+
+def load(task: str, **overrides) -> PegInHole:
+    """A PegInHole env of `task` (MuJoCo Playground's registry style): `overrides` are
+    EnvConfig fields, or RewardConfig fields (e.g. force_penalty=True) for its reward.
+
+        env = mjx_envs.load("square", image_size=64)
+        state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    """
+    env_fields = {f.name for f in dataclasses.fields(EnvConfig)} - {"task"}
+    reward_fields = {f.name for f in dataclasses.fields(RewardConfig)}
+    unknown = sorted(set(overrides) - env_fields - reward_fields)
+    if unknown:
+        raise ValueError(f"unknown env option {unknown[0]!r}; allowed: "
+                         f"{', '.join(sorted(env_fields | reward_fields))}")
+    reward = overrides.pop("reward", RewardConfig())
+    reward = dataclasses.replace(reward, **{k: overrides.pop(k) for k in sorted(reward_fields & set(overrides))})
+    return PegInHole(EnvConfig(task=task, reward=reward, **overrides))

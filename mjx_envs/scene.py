@@ -56,6 +56,10 @@ PEG_GRIP_DEPTH = 0.004  # peg length held between the pads; the rest must fit th
 HOLE_XY = (0.60, 0.0)
 FIXTURE_HEIGHT = 0.05
 NOMINAL_TIP_HEIGHT = 0.04  # nominal peg-tip height above the hole surface at reset
+# The fixed scene camera (world frame, metres; degrees).
+SCENE_CAMERA_POS = (1.15, -0.85, 0.60)
+SCENE_CAMERA_TARGET = (0.40, 0.0, 0.25)
+SCENE_CAMERA_FOVY = 45.0
 
 COLORS = {
     "robot": (0.85, 0.45, 0.10, 1.0),
@@ -220,6 +224,13 @@ def build_spec(config: SceneConfig) -> tuple[mujoco.MjSpec, shapes.TaskGeometry]
     _add_prism(spec, fixture, "fixture_floor", geom.fixture_floor, COLORS["floor"])
     fixture.add_site(name="hole_top", pos=(0, 0, 0), group=SITE_GROUP)
     fixture.add_site(name="hole_bottom", pos=(0, 0, -geom.hole_depth), group=SITE_GROUP)
+    # fixed third-person camera (videos, mjx_envs.PegInHole.render(camera="scene")): front-left of
+    # the arm, seeing the arm and the hole; on the static fixture body, so its id follows wrist_cam's
+    scene_cam = np.array(SCENE_CAMERA_POS) - (*HOLE_XY, FIXTURE_HEIGHT)
+    fixture.add_camera(name="scene_cam", pos=scene_cam,
+                       quat=_look_at_quat(scene_cam, np.array(SCENE_CAMERA_TARGET) - (*HOLE_XY, FIXTURE_HEIGHT),
+                                          up=(0.0, 0.0, 1.0)),
+                       fovy=SCENE_CAMERA_FOVY)
 
     # --- actuators: joint torques ---
     for i, limit in enumerate(TORQUE_LIMITS):
