@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import presets, run, validate
+from experiments import presets, training, validate
 from s2p_jax import train
 
 
@@ -61,16 +61,15 @@ def main(argv=None):
               "conv_impl", "augment_at_gather", "seed_updates"):
         if getattr(args, k) is not None:
             values[k] = getattr(args, k)
-    values = run.resolve_seed_updates(values)
-    fields = {f.name for f in dataclasses.fields(run.RunConfig)}
-    cfg = run.RunConfig(preset=args.preset, **{k: v for k, v in values.items() if k in fields})
-    scheme = run._scheme(cfg)
+    values = training.resolve_seed_updates(values)
+    cfg = training.RunConfig(preset=args.preset, **{k: v for k, v in values.items() if k in training.FIELDS})
+    scheme = training.make_scheme(cfg)
     fpd = scheme.env_steps_per_decision
     # one chunk of chunk_iters vector steps; updates from the (nstep + 2)-th step on
     cfg = dataclasses.replace(cfg, warmup_frames=0, log_every=args.chunk_iters * cfg.num_envs * fpd,
                               frames=4 * args.chunk_iters * cfg.num_envs * fpd, logdir="/tmp/unused")
-    run._validate(cfg)
-    b = run.build(cfg)
+    training.validate_config(cfg)
+    b = training.build(cfg)
     print(f"device {jax.devices()[0]}, {cfg.task}/{cfg.method}, {cfg.num_envs} envs x {cfg.num_seeds} seeds, "
           f"{cfg.image_size}px, UTD {cfg.utd} ({b.train_config.updates_per_iter} updates of batch "
           f"{cfg.batch_size} per vector step), {fpd} env steps per decision, seed updates "
@@ -100,7 +99,7 @@ def main(argv=None):
     if args.loop_only:
         return {"loop_s": loop, "fps": frames / loop, "init_s": t_init, "first_chunk_s": t_first}
 
-    agent = __import__(run.METHODS[cfg.method].agent, fromlist=["x"])
+    agent = training.agent_module(cfg)
     env, senv, nstreams = b.env.env, b.env, len(scheme.action_dims)
     seed0 = jax.tree.map(lambda x: x[0], st.seeds)
     key = jax.random.PRNGKey(1)

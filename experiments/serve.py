@@ -214,20 +214,20 @@ def _read_config(run_dir: str) -> dict:
             saved = json.load(fh)["run"]
     except (ValueError, KeyError, TypeError) as e:
         raise CheckpointError(f"{path} is unreadable ({type(e).__name__}: {e})") from None
-    saved.setdefault("augment_at_gather", False)   # as experiments.run._load_config
+    saved.setdefault("augment_at_gather", False)   # as experiments.training.load_config
     return saved
 
 
 def _run_config(saved: dict, path: str):
-    from experiments import run
-    fields = {f.name for f in dataclasses.fields(run.RunConfig)}
+    from experiments import training
     try:
-        cfg = run.RunConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in saved.items() if k in fields})
+        cfg = training.RunConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in saved.items()
+                                    if k in training.FIELDS})
     except TypeError as e:
         raise CheckpointError(f"{path} is unreadable ({e})") from None
-    if cfg.method not in run.METHODS:
+    if cfg.method not in training.METHODS:
         raise CheckpointError(f"method {cfg.method!r} of {path} cannot be served; supported: "
-                              f"{', '.join(run.METHODS)}")
+                              f"{', '.join(training.METHODS)}")
     return cfg
 
 
@@ -238,7 +238,7 @@ def load_policy(run_dir: str, step: int | None = None, seed_index: int = 0,
     Read-only: nothing in run_dir is created or changed. Raises CheckpointError
     (one line) for a missing run, config or checkpoint, or an unreadable one.
     """
-    from experiments import run
+    from experiments import training
     from s2p_jax import checkpoint as ckpt_lib, train
     run_dir = os.path.abspath(run_dir)
     if not os.path.isdir(run_dir):
@@ -257,7 +257,7 @@ def load_policy(run_dir: str, step: int | None = None, seed_index: int = 0,
         if step is not None and step not in steps:
             raise CheckpointError(f"no checkpoint step {step} in {ckpt_dir}; steps: {', '.join(map(str, steps))}")
         step = steps[-1] if step is None else step
-        b = run.build(cfg)
+        b = training.build(cfg)
         abstract = jax.eval_shape(b.init, train.seed_keys(cfg.seed, cfg.num_seeds))
         try:
             agents, meta = ckpt.restore_part(abstract, lambda s: s.seeds.agent, step)
@@ -271,7 +271,7 @@ def load_policy(run_dir: str, step: int | None = None, seed_index: int = 0,
     info = {"task": cfg.task, "force_penalty": cfg.force_penalty, "run_dir": run_dir,
             "seed": cfg.seed + seed_index,
             "checkpoint": {"step": int(step), "frames": meta.get("frames"), "steps": steps}}
-    module = importlib.import_module(run.METHODS[cfg.method].agent)
+    module = training.agent_module(cfg)
     return Policy(cfg.method, module, agent_state, b.env, b.env.env.config, info, max_batch=max_batch)
 
 
@@ -281,19 +281,18 @@ def untrained_policy(method: str = "s2p_drqv2", task: str = "square", preset: st
     """A freshly initialised (untrained) policy of `preset`'s network and image size: the
     same program as a trained run of that config, for client plumbing and latency. No
     MJX env is built (the command mapping needs only the scheme and the env config)."""
-    from experiments import presets, run
+    from experiments import presets, training
     from mjx_envs import env as env_lib, wrappers
-    values = run.resolve_seed_updates(presets.resolve(preset))
-    fields = {f.name for f in dataclasses.fields(run.RunConfig)}
+    values = training.resolve_seed_updates(presets.resolve(preset))
     values.update(method=method, task=task, force_penalty=force_penalty, action_repeat=action_repeat, seed=seed)
     if image_size is not None:
         values["image_size"] = image_size
-    if method not in run.METHODS:
-        raise ValueError(f"unknown method {method!r}; allowed: {', '.join(run.METHODS)}")
-    cfg = run.RunConfig(preset=preset, **{k: v for k, v in values.items() if k in fields})
-    scheme = run._scheme(cfg)
-    spec = run._spec(cfg, scheme)
-    module = importlib.import_module(run.METHODS[method].agent)
+    if method not in training.METHODS:
+        raise ValueError(f"unknown method {method!r}; allowed: {', '.join(training.METHODS)}")
+    cfg = training.RunConfig(preset=preset, **{k: v for k, v in values.items() if k in training.FIELDS})
+    scheme = training.make_scheme(cfg)
+    spec = training.make_spec(cfg, scheme)
+    module = training.agent_module(cfg)
     env_config = env_lib.EnvConfig(task=task, observation="pixels", image_size=cfg.image_size,
                                    max_episode_steps=cfg.max_episode_steps)
     scheme_env = wrappers.SchemeEnv(types.SimpleNamespace(config=env_config), scheme)  # commands only

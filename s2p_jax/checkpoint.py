@@ -61,6 +61,16 @@ class Checkpointer:
             raise self._unreadable(step, e) from None
         return state, dict(out["meta"])
 
+    def read_meta(self, step: int | None = None) -> dict:
+        """The JSON metadata of `step` (latest if None) alone: no array is read."""
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"no checkpoint in {self.directory}")
+        try:
+            return dict(self._mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"])
+        except Exception as e:
+            raise self._unreadable(step, e) from None
+
     def restore_part(self, abstract_state, part, step: int | None = None):
         """(part(state), meta) of `step` (latest if None), reading only part's leaves.
 

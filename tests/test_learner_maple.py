@@ -202,10 +202,11 @@ def test_cli_builds_maple(tmp_path, force, dims, steps, target_p):
     from experiments import run
     cfg, _ = run.resolve(["--preset=smoke", "--method=maple", f"--force_penalty={force}",
                           f"--logdir={tmp_path}/x"])
-    scheme = run._scheme(cfg)
+    from experiments import training
+    scheme = training.make_scheme(cfg)
     assert scheme.name == ("maple_force" if force else "maple") and scheme.action_dims == dims
     assert scheme.env_steps_per_decision == steps                  # AR 2, or 1 under the force penalty
-    spec = run._spec(cfg, scheme)
+    spec = training.make_spec(cfg, scheme)
     assert isinstance(spec.config, MAPLEConfig) and spec.config.batch_size == cfg.batch_size
     np.testing.assert_allclose(maple.target_entropy(spec), [0.5 * math.log(2), target_p], rtol=1e-6)
 
