@@ -13,15 +13,21 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
-from experiments import run, validate
+from experiments import run, training, validate
 
 TINY = ["--preset=smoke", "--task=square", "--frames=160", "--log_every=40", "--warmup_frames=40",
         "--num_expl_frames=40", "--eval_every=80", "--checkpoint_every=80", "--max_episode_steps=20",
         "--image_size=16", "--eval_episodes=2", "--num_envs=2", "--utd=2", "--batch_size=16",
         "--no_progress"]
 VOLATILE = ("fps", "chunk_seconds", "wall_seconds")
+# TINY as experiments.training.config overrides (the notebook's SEED_SWEEP_OVERRIDES)
+TINY_OVERRIDES = dict(frames=160, log_every=40, warmup_frames=40, num_expl_frames=40, eval_every=80,
+                      checkpoint_every=80, max_episode_steps=20, image_size=16, eval_episodes=2, num_envs=2,
+                      utd=2, batch_size=16)
+NOTEBOOK_SEEDS = 3     # NUM_SEEDS in experiments/notebooks/seed_sweep.ipynb
 
 
 def _lines(run_dir):
@@ -149,14 +155,14 @@ def test_bad_flag_cli_has_no_traceback(tmp_path):
 
 
 def test_seed_sweep_notebook_executes(tmp_path):
-    """The notebook end to end with the smoke preset, shrunk to this file's TINY run (one seed)."""
+    """The notebook end to end at its own seed count, with the smoke preset shrunk to this file's
+    TINY sizes; it trains through experiments.training and draws the success curve over seeds."""
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
     pytest.importorskip("ipykernel")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     nb = nbformat.read(os.path.join(root, "experiments/notebooks/seed_sweep.ipynb"), as_version=4)
-    flags = [f for f in TINY if not f.startswith("--preset")] + ["--num_seeds=1"]
-    env = {"SEED_SWEEP_FLAGS": json.dumps(flags), "SEED_SWEEP_LOGDIR": str(tmp_path)}
+    env = {"SEED_SWEEP_OVERRIDES": json.dumps(TINY_OVERRIDES), "SEED_SWEEP_LOGDIR": str(tmp_path)}
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     try:
@@ -169,7 +175,13 @@ def test_seed_sweep_notebook_executes(tmp_path):
             else:
                 os.environ[k] = v
     assert os.path.isfile(tmp_path / "curves.png")
-    assert os.path.isfile(tmp_path / "square" / "s2p_drqv2" / "metrics.jsonl")
+    lines = _lines(tmp_path / "square" / "s2p_drqv2")
+    seeds = sorted({x["seed"] for x in lines})
+    assert len(seeds) == NOTEBOOK_SEEDS and len(seeds) > 1        # the notebook's own default, several seeds
+    assert all(x["eval_success"] is not None for x in lines if x["frames"] == 160)
+    shown = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+             if "image/png" in o.get("data", {})]
+    assert shown, "the notebook displays no plot"
 
 
 @pytest.mark.slow
@@ -204,11 +216,14 @@ def test_a_stop_signal_during_the_last_chunk_completes_the_run(runs, tmp_path, m
     d = tmp_path / "last"
     run.main(TINY + [f"--logdir={d}", "--stop_after_chunks=3"])          # 3 of 4 chunks
     capsys.readouterr()
+    fn = training.Built.fn
 
-    def signalled(stop):                     # as if SIGTERM arrived while the chunk ran
-        stop.signum = signal.SIGTERM
-        return stop
-    monkeypatch.setattr(run._Stop, "__enter__", signalled)
+    def signalled(self, name):               # a real SIGTERM while the chunk runs
+        f = fn(self, name)
+        if name != "run_chunk":
+            return f
+        return lambda state: (os.kill(os.getpid(), signal.SIGTERM), f(state))[1]
+    monkeypatch.setattr(training.Built, "fn", signalled)
     assert run.main(["--resume", f"--logdir={d}", "--no_progress"]) == str(d)
     assert "the run is complete (4 chunks)" in capsys.readouterr().err
     assert _stable(_lines(d)) == _stable(_lines(runs["full"]))
@@ -238,3 +253,124 @@ def test_seed_updates_auto_picks_map_for_cudnn_convs_on_one_device(tmp_path):
     assert cfg.seed_updates == "map"
     cfg, _ = run.resolve(TINY + ["--num_seeds=3", f"--logdir={tmp_path}/b"])
     assert cfg.seed_updates == "vmap"
+
+
+def test_two_seeds_train_on_the_real_env_through_evals_and_checkpoints(tmp_path):
+    """--num_seeds=2 on the MJX env: per-seed lines, evaluations with videos, checkpoints (this hung
+    at the first evaluation before training.precompile serialised the compiles on small hosts)."""
+    d = run.main(TINY + ["--num_seeds=2", f"--logdir={tmp_path}/two"])
+    lines = _lines(d)
+    assert [(x["frames"], x["seed"]) for x in lines] == [(f, s) for f in (0, 40, 80, 120, 160) for s in (0, 1)]
+    evals = [x for x in lines if x["eval_success"] is not None]
+    assert {x["frames"] for x in evals} == {0, 80, 160} and {x["seed"] for x in evals} == {0, 1}
+    assert all(isinstance(x["critic_loss"], float) for x in lines if x["frames"] == 160)
+    assert [s for s in sorted(os.listdir(os.path.join(d, "checkpoints"))) if s.isdigit()] == ["2", "4"]
+    videos = sorted(os.listdir(os.path.join(d, "videos")))
+    assert "eval_00000000_seed0.gif" in videos and "scene_00000000_seed0.gif" in videos
+
+
+def test_third_person_clip_is_the_same_episode_as_the_wrist_gif(runs):
+    """Each eval video point writes the wrist GIF and a scene-camera GIF of the same episode:
+    one scene frame per decision (plus the start) against one wrist frame per primitive."""
+    from PIL import Image
+    vid = os.path.join(runs["full"], "videos")
+    for name in sorted(f for f in os.listdir(vid) if f.startswith("eval_")):
+        wrist, scene = Image.open(os.path.join(vid, name)), Image.open(os.path.join(vid, "scene" + name[4:]))
+        decisions = json.load(open(os.path.join(runs["full"], "config.json")))["derived"]["decisions_per_episode"]
+        assert scene.n_frames == 1 + decisions and wrist.n_frames == 1 + 2 * decisions   # S2P: 2 primitives
+        assert scene.size == (128, 128)
+        frames = []
+        for i in range(scene.n_frames):
+            scene.seek(i)
+            frames.append(np.asarray(scene.convert("RGB")))
+        assert np.ptp(np.stack(frames).astype(int), axis=0).max() > 0      # the arm moves in view
+
+
+def _run_cli(args, **kw):
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    return subprocess.Popen([sys.executable, "-m", "experiments.run", *args], cwd=root,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def test_a_kill_before_checkpoint_0_leaves_a_resumable_run(runs, tmp_path):
+    """SIGKILL once config.json exists (before checkpoint 0: compile, init, first eval), then
+    --resume starts it from chunk 0 and finishes it like an uninterrupted run."""
+    import signal
+    import time
+    d = tmp_path / "killed_early"
+    p = _run_cli(TINY + [f"--logdir={d}"])
+    deadline = time.time() + 300
+    while time.time() < deadline and p.poll() is None and not (d / "config.json").exists():
+        time.sleep(0.05)
+    p.send_signal(signal.SIGKILL)
+    p.communicate(timeout=60)
+    ck = d / "checkpoints"
+    assert (d / "config.json").exists() and not (ck.exists() and [s for s in os.listdir(ck) if s.isdigit()])
+    with pytest.raises(validate.UsageError, match="exists and is not empty; pass --resume"):
+        run.resolve(TINY + [f"--logdir={d}"])
+    run.main(["--resume", f"--logdir={d}", "--no_progress"])
+    assert _stable(_lines(d)) == _stable(_lines(runs["full"]))
+
+
+def test_ctrl_c_during_the_compile_stops_with_a_resumable_run(runs, tmp_path):
+    """SIGINT while compiling: the handler is installed before the compile, the run stops at the
+    next boundary with rc 130 and a hint, and --resume completes it."""
+    import signal
+    import time
+    d = tmp_path / "interrupted"
+    p = _run_cli(TINY + [f"--logdir={d}"])
+    deadline = time.time() + 300
+    while time.time() < deadline and p.poll() is None and not (d / "config.json").exists():
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=600)
+    assert p.returncode == 128 + signal.SIGINT, err[-2000:]
+    assert "resume with --resume" in err and "Traceback" not in err
+    run.main(["--resume", f"--logdir={d}", "--no_progress"])
+    assert _stable(_lines(d)) == _stable(_lines(runs["full"]))
+
+
+def test_resume_falls_back_to_the_newest_checkpoint_that_restores(runs, tmp_path, capsys):
+    """The stopped run keeps checkpoints 0 and 2; with 2 corrupt, resume warns, continues from 0
+    (truncating metrics.jsonl to its lines) and ends identical to the uninterrupted run."""
+    d = tmp_path / "corrupt_latest"
+    shutil.copytree(f"{runs['root']}/stopped_copy", d)
+    assert sorted(s for s in os.listdir(d / "checkpoints") if s.isdigit()) == ["0", "2"]
+    for dirpath, _, files in os.walk(d / "checkpoints" / "2" / "state"):
+        for f in files:
+            with open(os.path.join(dirpath, f), "wb") as fh:
+                fh.write(b"garbage")
+    capsys.readouterr()
+    run.main(["--resume", f"--logdir={d}", "--no_progress"])
+    err = capsys.readouterr().err
+    assert "checkpoint 2" in err and "resuming from checkpoint 0" in err
+    assert _stable(_lines(d)) == _stable(_lines(runs["full"]))
+    assert os.listdir(d / "unreadable_checkpoints")                   # kept aside, not deleted
+
+
+def test_a_second_resume_of_a_run_in_use_is_refused(runs, tmp_path):
+    """While a run holds the directory's lock, another --resume exits at once with one line."""
+    import time
+    d = tmp_path / "busy"
+    shutil.copytree(f"{runs['root']}/stopped_copy", d)
+    before = {f: os.path.getmtime(os.path.join(dp, f)) for dp, _, fs in os.walk(d) for f in fs}
+    with training.RunDirLock(str(d)):
+        t0 = time.time()
+        p = _run_cli(["--resume", f"--logdir={d}", "--no_progress"])
+        _, err = p.communicate(timeout=120)
+        took = time.time() - t0
+    err = [x for x in err.splitlines() if "warp" not in x]
+    assert p.returncode != 0 and len(err) == 1 and "is in use by another run" in err[0], err
+    assert took < 60
+    after = {f: os.path.getmtime(os.path.join(dp, f)) for dp, _, fs in os.walk(d) for f in fs}
+    assert after == before
+
+
+def test_resume_of_a_finished_run_says_so_without_compiling(runs, monkeypatch, capsys):
+    def no_build(cfg):
+        raise AssertionError("a finished run was built")
+    monkeypatch.setattr(training, "build", no_build)
+    before = _lines(runs["full"])
+    assert run.main(["--resume", f"--logdir={runs['full']}", "--no_progress"]) == runs["full"]
+    assert "is complete (4 of 4 chunks); nothing to do" in capsys.readouterr().err
+    assert _lines(runs["full"]) == before
