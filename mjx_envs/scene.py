@@ -57,8 +57,8 @@ HOLE_XY = (0.60, 0.0)
 FIXTURE_HEIGHT = 0.05
 NOMINAL_TIP_HEIGHT = 0.04  # nominal peg-tip height above the hole surface at reset
 # The fixed scene camera (world frame, metres; degrees).
-SCENE_CAMERA_POS = (1.15, -0.85, 0.60)
-SCENE_CAMERA_TARGET = (0.40, 0.0, 0.25)
+SCENE_CAMERA_POS = (1.00, -0.62, 0.50)
+SCENE_CAMERA_TARGET = (0.48, 0.0, 0.22)
 SCENE_CAMERA_FOVY = 45.0
 
 COLORS = {
