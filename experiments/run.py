@@ -13,8 +13,7 @@ from __future__ import annotations
 import mjx_envs  # noqa: F401  (XLA flags before jax)
 
 import argparse
-import dataclasses
-import os
+import json
 import sys
 from typing import Any
 
@@ -22,7 +21,7 @@ import jax
 
 from experiments import presets, training, validate
 # the library's names, as experiments.run has always exposed them
-from experiments.training import (METHODS, PLANNED_METHODS, Built, Method, RunConfig, _Stop,  # noqa: F401
+from experiments.training import (METHODS, PLANNED_METHODS, Built, Method, RunConfig,  # noqa: F401
                                   build, domain_randomization, dr_strength, load_config, precompile,
                                   resolve_seed_updates, total_chunks, write_gif)
 
@@ -126,7 +125,7 @@ def resolve(argv) -> tuple[RunConfig, argparse.Namespace]:
             raise validate.UsageError("--resume needs --logdir=RUN_DIR")
         cfg = training.load_config(args.logdir)
         for k, v in explicit.items():
-            if training._jsonable(getattr(cfg, k)) != training._jsonable(v):
+            if json.loads(json.dumps(getattr(cfg, k))) != json.loads(json.dumps(v)):
                 raise validate.UsageError(f"--{k}={v!r} differs from the run's {getattr(cfg, k)!r} "
                                           f"({args.logdir}/config.json); drop it to resume")
         training.validate_config(cfg)

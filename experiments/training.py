@@ -766,7 +766,7 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
                           "total_frames": n_chunks * b.frames_per_chunk, "fps": fps, "lines": lines})
 
         try:
-            if chunk == 0:
+            if restored is None:       # a fresh start (a restored checkpoint 0 has its eval lines)
                 m = evaluate(0)
                 lines = [{"frames": 0, "env_frames": 0, "seed": s, "chunk": 0, "train_return": None,
                           "eval_success": _scalar(m["eval_success"][i]), "eval_return": _scalar(m["eval_return"][i]),

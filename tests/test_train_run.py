@@ -354,8 +354,8 @@ def test_a_second_resume_of_a_run_in_use_is_refused(runs, tmp_path):
     import time
     d = tmp_path / "busy"
     shutil.copytree(f"{runs['root']}/stopped_copy", d)
-    before = {os.path.join(dp, f): os.path.getmtime(os.path.join(dp, f)) for dp, _, fs in os.walk(d) for f in fs}
     with training.RunDirLock(str(d)):
+        before = {os.path.join(dp, f): os.path.getmtime(os.path.join(dp, f)) for dp, _, fs in os.walk(d) for f in fs}
         t0 = time.time()
         p = _run_cli(["--resume", f"--logdir={d}", "--no_progress"])
         _, err = p.communicate(timeout=120)
