@@ -158,8 +158,9 @@ def test_train_loop_runs_s2p_sac_without_host_transfers():
 def test_cli_builds_s2p_sac(tmp_path):
     from experiments import run
     cfg, _ = run.resolve(["--preset=smoke", "--method=s2p_sac", f"--logdir={tmp_path}/x"])
-    scheme = run._scheme(cfg)
-    spec = run._spec(cfg, scheme)
+    from experiments import training
+    scheme = training.make_scheme(cfg)
+    spec = training.make_spec(cfg, scheme)
     assert isinstance(spec.config, SACConfig) and spec.num_streams == 2
     assert spec.config.batch_size == cfg.batch_size and spec.config.utd == cfg.utd
 

@@ -138,7 +138,8 @@ def test_train_loop_runs_svea_without_host_transfers():
 def test_cli_builds_svea(tmp_path):
     from experiments import run
     cfg, _ = run.resolve(["--preset=smoke", "--method=svea", f"--logdir={tmp_path}/x"])
-    scheme = run._scheme(cfg)
-    spec = run._spec(cfg, scheme)
+    from experiments import training
+    scheme = training.make_scheme(cfg)
+    spec = training.make_spec(cfg, scheme)
     assert scheme.name == "s2p_sim2real" and spec.action_dims == (3, 1)
     assert isinstance(spec.config, SVEAConfig) and spec.config.batch_size == cfg.batch_size
