@@ -2,7 +2,7 @@
 
 Everything is validated before anything compiles. Outputs in --logdir:
 config.json (the resolved config), metrics.jsonl (one line per seed per
-chunk), videos/*.gif (eval episodes: eval_* wrist camera, scene_* the same
+chunk), videos/*.gif (eval episodes: eval_* wrist camera, 3rd_person_* the same
 episode from the fixed third-person camera), checkpoints/ (orbax), tb/
 (TensorBoard, only if tensorboardX or torch's writer imports), .lock (held
 while a run uses the directory). The run itself is `experiments.training.train`;

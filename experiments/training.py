@@ -741,7 +741,7 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
                           np.asarray(wrist[0]), scale=max(1, 96 // cfg.image_size))
                 if scene is not None:     # the same episode from the fixed scene camera, at the same pace
                     per_decision = max(1, (wrist.shape[1] - 1) // max(1, scene.shape[1] - 1))
-                    write_gif(os.path.join(run_dir, "videos", f"scene_{frames:08d}_seed{seeds[0]}.gif"),
+                    write_gif(os.path.join(run_dir, "videos", f"3rd_person_{frames:08d}_seed{seeds[0]}.gif"),
                               np.asarray(scene[0]), scale=max(1, 128 // SCENE_VIDEO_SIZE), ms=80 * per_decision)
             return m
 

@@ -266,7 +266,7 @@ def test_two_seeds_train_on_the_real_env_through_evals_and_checkpoints(tmp_path)
     assert all(isinstance(x["critic_loss"], float) for x in lines if x["frames"] == 160)
     assert [s for s in sorted(os.listdir(os.path.join(d, "checkpoints"))) if s.isdigit()] == ["2", "4"]
     videos = sorted(os.listdir(os.path.join(d, "videos")))
-    assert "eval_00000000_seed0.gif" in videos and "scene_00000000_seed0.gif" in videos
+    assert "eval_00000000_seed0.gif" in videos and "3rd_person_00000000_seed0.gif" in videos
 
 
 def test_third_person_clip_is_the_same_episode_as_the_wrist_gif(runs):
@@ -275,7 +275,7 @@ def test_third_person_clip_is_the_same_episode_as_the_wrist_gif(runs):
     from PIL import Image
     vid = os.path.join(runs["full"], "videos")
     for name in sorted(f for f in os.listdir(vid) if f.startswith("eval_")):
-        wrist, scene = Image.open(os.path.join(vid, name)), Image.open(os.path.join(vid, "scene" + name[4:]))
+        wrist, scene = Image.open(os.path.join(vid, name)), Image.open(os.path.join(vid, "3rd_person" + name[4:]))
         decisions = json.load(open(os.path.join(runs["full"], "config.json")))["derived"]["decisions_per_episode"]
         # (pillow merges identical consecutive frames into one longer frame)
         assert 2 <= scene.n_frames <= 1 + decisions and 2 <= wrist.n_frames <= 1 + 2 * decisions  # S2P: 2 per decision
