@@ -138,6 +138,21 @@ def _where(mask, a, b):
     return jax.tree.map(lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y), a, b)
 
 
+def over_seeds(f, num_seeds: int):
+    """`jax.vmap(f)` over the leading seed axis; for one seed, f on the squeezed arguments
+    with the axis put back. The same function, but one seed's program is traced without
+    batching its scans: vmap's scan rule re-batches every nested scan body (the eval
+    rollout over decisions, streams, physics substeps), which made tracing the eval and
+    chunk programs most of a run's start-up (docs/benchmarks.md, "Start-up")."""
+    if num_seeds != 1:
+        return jax.vmap(f)
+
+    def one(*args):
+        out = f(*jax.tree.map(lambda x: x[0], args))
+        return jax.tree.map(lambda x: x[None], out)
+    return one
+
+
 def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
     """Build the pure functions of one training setup.
 
@@ -267,14 +282,15 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
         if config.seed_updates == "map":
             agents, m = jax.lax.map(lambda x: update_seed(*x), xs)
         else:
-            agents, m = jax.vmap(update_seed)(*xs)
+            agents, m = over_seeds(update_seed, config.num_seeds)(*xs)
         return seeds.replace(agent=agents), m
 
     def reset_last(seeds, last, frames):
-        return jax.vmap(lambda s, l: s.replace(env=_where(l, v_auto_reset(s.env, frames), s.env)))(seeds, last)
+        return over_seeds(lambda s, l: s.replace(env=_where(l, v_auto_reset(s.env, frames), s.env)),
+                          config.num_seeds)(seeds, last)
 
     def iteration(ts: TrainState, _):
-        seeds, k_upd, stats, last = jax.vmap(collect)(ts.seeds)
+        seeds, k_upd, stats, last = over_seeds(collect, config.num_seeds)(ts.seeds)
         it = ts.iteration + 1
         # Resets (IK + forward + render) only on vector steps where some episode
         # ended; outside the seed vmap so the predicate stays unbatched.
@@ -372,7 +388,7 @@ def make_train(env: EnvFns, agent, spec, config: TrainConfig, shardings=None):
     def evaluate(agent_state, keys):
         """agent_state and keys with a leading seed axis -> (metrics per seed, videos);
         videos is (wrist, view) when env.video_frame is set."""
-        return jax.vmap(eval_seed)(agent_state, keys)
+        return over_seeds(eval_seed, config.num_seeds)(agent_state, keys)
 
     return init, run_chunk, evaluate
 
