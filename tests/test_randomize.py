@@ -293,11 +293,12 @@ def test_bad_dr_flags_one_line(flags, message, tmp_path):
     assert message in str(e.value) and "\n" not in str(e.value)
 
 
-def test_bad_dr_bool_is_an_argparse_error(tmp_path, capsys):
-    from experiments import run
-    with pytest.raises(SystemExit) as e:
+def test_bad_dr_bool_is_a_one_line_error(tmp_path):
+    from experiments import run, validate
+    with pytest.raises(validate.UsageError) as e:
         run.resolve(_tiny() + ["--domain_randomization=maybe", f"--logdir={tmp_path}/x"])
-    assert e.value.code == 2 and "'maybe' is not a boolean (true/false)" in capsys.readouterr().err
+    msg = str(e.value.code)
+    assert "--domain_randomization: 'maybe' is not a boolean (true/false)" in msg and "\n" not in msg
 
 
 def test_dr_flags_resolve_presets_and_resume_config(tmp_path):
