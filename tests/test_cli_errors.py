@@ -10,7 +10,6 @@ time. A few cases per CLI also run cold, as plain `python -m` processes, for the
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import socket
@@ -20,6 +19,7 @@ import tempfile
 import time
 
 import pytest
+from dir_snapshot import snapshot
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 LIMIT_S = 10.0
@@ -30,19 +30,6 @@ RUN_CFG = {"preset": "smoke", "task": "square", "method": "s2p_drqv2", "seed": 0
            "hidden_dims": [64, 64], "feature_dim": 32, "conv_impl": "im2col", "seed_updates": "vmap"}
 METRICS = [{"frames": 0, "env_frames": 0, "seed": 0, "chunk": 0, "eval_success": 0.0, "eval_return": 1.5},
            {"frames": 80, "env_frames": 80, "seed": 0, "chunk": 2, "eval_success": 0.5, "eval_return": 3.0}]
-
-
-def snapshot(d) -> dict:
-    """{relative path: sha256 of the file, or 'dir'} of everything under d."""
-    out = {}
-    for dirpath, dirs, files in os.walk(d):
-        for name in dirs:
-            out[os.path.relpath(os.path.join(dirpath, name), d)] = "dir"
-        for name in files:
-            p = os.path.join(dirpath, name)
-            with open(p, "rb") as fh:
-                out[os.path.relpath(p, d)] = hashlib.sha256(fh.read()).hexdigest()
-    return out
 
 
 def make_run(d, metrics_text=None, config_text=None):

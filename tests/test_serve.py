@@ -7,7 +7,6 @@ smoke network (no MJX env needed for their command mapping).
 """
 from __future__ import annotations
 
-import hashlib
 import http.client
 import io
 import json
@@ -28,6 +27,7 @@ import pytest
 
 from experiments import run, serve
 from s2p_jax import checkpoint as ckpt_lib, train
+from dir_snapshot import snapshot
 
 TINY = ["--preset=smoke", "--task=square", "--frames=160", "--log_every=40", "--warmup_frames=40",
         "--num_expl_steps=20", "--eval_every=80", "--checkpoint_every=80", "--max_episode_steps=20",
@@ -35,19 +35,6 @@ TINY = ["--preset=smoke", "--task=square", "--frames=160", "--log_every=40", "--
         "--no_progress"]
 OBS = (3, 16, 16, 3)
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def snapshot(d) -> dict:
-    """{relative path: sha256 of the file, or 'dir'} of everything under d."""
-    out = {}
-    for dirpath, dirs, files in os.walk(d):
-        for name in dirs:
-            out[os.path.relpath(os.path.join(dirpath, name), d)] = "dir"
-        for name in files:
-            p = os.path.join(dirpath, name)
-            with open(p, "rb") as fh:
-                out[os.path.relpath(p, d)] = hashlib.sha256(fh.read()).hexdigest()
-    return out
 
 
 def frames(n=None, seed=0):
