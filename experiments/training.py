@@ -432,8 +432,8 @@ def precompile(b: Built, cfg: RunConfig, log: Callable[[str], None] | None = Non
         b.compiled.update({k: f.result() for k, f in futures.items()})
 
 
-# Cold compile of the three programs, measured (docs/benchmarks.md, "Start-up"): the README's
-# CPU command on 2 cores and the paper's config on an H100.
+# Cold compile of the three programs, measured: the README's CPU command on 2 cores
+# (docs/benchmarks.md, "The README's CPU command, cold") and the paper's config on an H100.
 _COLD_COMPILE = {"cpu": "about 3 minutes on 2 CPU cores", "gpu": "about 2 minutes"}
 
 

@@ -143,7 +143,8 @@ def over_seeds(f, num_seeds: int):
     with the axis put back. The same function, but one seed's program is traced without
     batching its scans: vmap's scan rule re-batches every nested scan body (the eval
     rollout over decisions, streams, physics substeps), which made tracing the eval and
-    chunk programs most of a run's start-up (docs/benchmarks.md, "Start-up")."""
+    chunk programs most of a run's start-up (docs/benchmarks.md, "The README's CPU
+    command, cold")."""
     if num_seeds != 1:
         return jax.vmap(f)
 
