@@ -32,7 +32,6 @@ from __future__ import annotations
 import mjx_envs  # noqa: F401  (XLA flags before jax)
 
 import dataclasses
-import importlib
 import io
 import json
 import os
