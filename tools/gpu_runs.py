@@ -142,7 +142,7 @@ def chunks_until(logdir: str, frames: int, frames_per_chunk: int = 2560) -> int:
     return max(0, -(-frames // frames_per_chunk) - done)
 
 
-def wait_all(procs, timeout: float, grace: float, poll: float = 1.0) -> dict[str, float]:
+def wait_all(procs, timeout: float, grace: float, poll: float = 1.0, on_exit=None) -> dict[str, float]:
     """Wait for (name, Popen, t0) runs; SIGTERM at `timeout`, SIGKILL `grace` s later.
 
     run.py checkpoints after the chunk it is in when SIGTERM comes; a chunk
@@ -155,6 +155,8 @@ def wait_all(procs, timeout: float, grace: float, poll: float = 1.0) -> dict[str
         for name, proc, t0 in procs:
             if name not in walls and proc.poll() is not None:
                 walls[name] = time.time() - t0
+                if on_exit is not None:
+                    on_exit(name, proc, walls[name])
         if time.time() > deadline:
             for _, proc, _ in procs:
                 if proc.poll() is None:
@@ -182,12 +184,76 @@ def with_earlier_segments(path: str, info: dict) -> dict:
             "wall_seconds_total": round(sum(x["wall_seconds"] for x in segments), 1)}
 
 
+def pack(tar_path: str, launch: dict, status: dict[str, tuple[int | None, float]]) -> None:
+    """Write each run's run.json and put its small files into `tar_path`.
+
+    `launch` is what main recorded when it started the runs (launch.json);
+    `status` maps a run's name to (return code, or None while it runs; wall s).
+    """
+    with tarfile.open(tar_path, "w:gz") as tar:
+        for r in launch["runs"]:
+            name, logdir = r["name"], r["logdir"]
+            returncode, wall = status[name]
+            info = {"command": "python -m experiments.run " + " ".join(r["args"]),
+                    "commit": launch["commit"], "code_digest": launch["code_digest"],
+                    "device": launch["device"], "date": launch["date"],
+                    "wall_seconds": round(wall, 1), "returncode": returncode,
+                    "running": returncode is None,
+                    "concurrent_runs": len(launch["runs"]), "resumed": r["resumed"],
+                    # compile time is only "compile included" with a cold cache
+                    "compile_cache_files_at_start": launch["compile_cache_files_at_start"]}
+            info = with_earlier_segments(os.path.join(logdir, "run.json"), info)
+            with open(os.path.join(logdir, "run.json") if os.path.isdir(logdir) else os.devnull, "w") as fh:
+                json.dump(info, fh, indent=1)
+            with open(r["log"]) as fh:
+                tail = fh.readlines()[-60:]
+            print(f"== {name}: rc {returncode}, {wall:.0f} s; {info['command']}")
+            print("".join(tail[-8:]), end="")
+            if not os.path.isdir(logdir):
+                continue
+            with open(os.path.join(logdir, "log_tail.txt"), "w") as fh:
+                fh.writelines(tail)
+            for f in ("config.json", "metrics.jsonl", "run.json", "log_tail.txt"):
+                if os.path.exists(os.path.join(logdir, f)):
+                    tar.add(os.path.join(logdir, f), arcname=f"{name}/{f}")
+            vids = sorted(os.listdir(os.path.join(logdir, "videos"))) if os.path.isdir(
+                os.path.join(logdir, "videos")) else []
+            if vids:
+                tar.add(os.path.join(logdir, "videos", vids[-1]), arcname=f"{name}/{vids[-1]}")
+            _print_curve(os.path.join(logdir, "metrics.jsonl"))
+
+
+def snapshot(root: str, out: str, tag: str) -> None:
+    """Pack the runs that a (detached) main started under `root`, finished or not.
+
+    A run still going gets `running: true` and its wall clock so far; its
+    metrics.jsonl holds every chunk and eval it has finished.
+    """
+    with open(os.path.join(root, "launch.json")) as fh:
+        launch = json.load(fh)
+    status = {}
+    for r in launch["runs"]:
+        rc_path = os.path.join(root, r["name"] + ".rc")
+        if os.path.exists(rc_path):
+            with open(rc_path) as fh:
+                rc, wall = json.load(fh)
+        else:
+            rc, wall = None, time.time() - r["t0"]
+        status[r["name"]] = (rc, wall)
+    pack(os.path.join(out, f"{tag}.tar.gz"), launch, status)
+
+
 def main(argv=None):
     if argv is None:
         argv = sys.argv[1:]
     if argv and argv[0] == "--verify":
         repo = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
         sys.exit(0 if verify(argv[1:], repo) else 1)
+    if argv and argv[0] == "--snapshot":
+        if len(argv) != 4:
+            sys.exit("usage: gpu_runs.py --snapshot ROOT OUT TAG")
+        snapshot(*argv[1:])
+        return
     p = argparse.ArgumentParser(prog="gpu_runs", description=__doc__.splitlines()[0])
     p.add_argument("--out", required=True)
     p.add_argument("--tag", required=True)
@@ -205,16 +271,18 @@ def main(argv=None):
     p.add_argument("runs", nargs="+")
     a = p.parse_args(argv)
     date = datetime.date.today().isoformat()
-    device = _device()
-    digest = code_digest(os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
     cache = compile_cache.cache_dir()
-    cached = sum(len(f) for _, _, f in os.walk(cache)) if os.path.isdir(cache) else 0
+    launch = {"commit": a.commit, "device": _device(), "date": date,
+              "code_digest": code_digest(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")),
+              "compile_cache_files_at_start": sum(len(f) for _, _, f in os.walk(cache))
+              if os.path.isdir(cache) else 0, "runs": []}
     procs = []
     env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
+    os.makedirs(a.root, exist_ok=True)
     for spec in a.runs:
         args = shlex.split(spec)
         name = run_name(args, date)
-        if any(name == q[0] for q in procs):            # same task/method/seeds twice: number them
+        if any(name == r["name"] for r in launch["runs"]):   # same task/method/seeds twice: number them
             name += f"_{len(procs)}"
         logdir = os.path.join(a.root, name)
         cmd = [sys.executable, "-m", "experiments.run", *args, f"--logdir={logdir}", "--no_progress"]
@@ -226,40 +294,25 @@ def main(argv=None):
                 print(f"== {name}: at {a.until_frames} frames already, not started")
                 continue
             cmd.append(f"--stop_after_chunks={left}")
-        os.makedirs(a.root, exist_ok=True)
-        log = open(os.path.join(a.root, name + ".log"), "w")
-        procs.append((name, logdir, args, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                                           env=env), time.time(), log))
-    walls = wait_all([(name, proc, t0) for name, _, _, proc, t0, _ in procs], a.timeout, a.grace)
-    tar_path = os.path.join(a.out, f"{a.tag}.tar.gz")
-    with tarfile.open(tar_path, "w:gz") as tar:
-        for name, logdir, args, proc, t0, log in procs:
-            log.close()
-            info = {"command": "python -m experiments.run " + " ".join(args),
-                    "commit": a.commit, "code_digest": digest, "device": device, "date": date,
-                    "wall_seconds": round(walls[name], 1), "returncode": proc.returncode,
-                    "concurrent_runs": len(procs), "resumed": "--resume" in proc.args,
-                    # compile time is only "compile included" with a cold cache
-                    "compile_cache_files_at_start": cached}
-            info = with_earlier_segments(os.path.join(logdir, "run.json"), info)
-            with open(os.path.join(logdir, "run.json") if os.path.isdir(logdir) else os.devnull, "w") as fh:
-                json.dump(info, fh, indent=1)
-            with open(os.path.join(a.root, name + ".log")) as fh:
-                tail = fh.readlines()[-60:]
-            print(f"== {name}: rc {proc.returncode}, {walls[name]:.0f} s; {info['command']}")
-            print("".join(tail[-8:]), end="")
-            if not os.path.isdir(logdir):
-                continue
-            with open(os.path.join(logdir, "log_tail.txt"), "w") as fh:
-                fh.writelines(tail)
-            for f in ("config.json", "metrics.jsonl", "run.json", "log_tail.txt"):
-                if os.path.exists(os.path.join(logdir, f)):
-                    tar.add(os.path.join(logdir, f), arcname=f"{name}/{f}")
-            vids = sorted(os.listdir(os.path.join(logdir, "videos"))) if os.path.isdir(
-                os.path.join(logdir, "videos")) else []
-            if vids:
-                tar.add(os.path.join(logdir, "videos", vids[-1]), arcname=f"{name}/{vids[-1]}")
-            _print_curve(os.path.join(logdir, "metrics.jsonl"))
+        log_path = os.path.join(a.root, name + ".log")
+        log = open(log_path, "w")
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+        procs.append((name, proc, time.time(), log))
+        launch["runs"].append({"name": name, "logdir": logdir, "args": args, "log": log_path,
+                               "t0": procs[-1][2], "pid": proc.pid, "resumed": "--resume" in cmd})
+    with open(os.path.join(a.root, "launch.json"), "w") as fh:
+        json.dump(launch, fh, indent=1)
+    walls = wait_all([(name, proc, t0) for name, proc, t0, _ in procs], a.timeout, a.grace,
+                     on_exit=lambda name, proc, wall: _write_rc(a.root, name, proc.returncode, wall))
+    for *_, log in procs:
+        log.close()
+    pack(os.path.join(a.out, f"{a.tag}.tar.gz"), launch,
+         {name: (proc.returncode, walls[name]) for name, proc, _, _ in procs})
+
+
+def _write_rc(root: str, name: str, returncode: int, wall: float) -> None:
+    with open(os.path.join(root, name + ".rc"), "w") as fh:
+        json.dump([returncode, wall], fh)
 
 
 def _print_curve(path: str) -> None:

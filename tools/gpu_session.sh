@@ -2,7 +2,7 @@
 # One device call: scripted-policy success on all tasks (compile-bound, run in
 # parallel), then the timing benchmarks one at a time. Usage on the device:
 #   bash tools/gpu_session.sh [sections...]   (default: oracle learner train)
-# sections: paper cmdbuf oracle learner variants convs one queue learnerprof quick control seedpick seedprof pair train seeds sweep
+# sections: paper paperbg cmdbuf oracle learner variants convs one queue learnerprof quick control seedpick seedprof pair train seeds sweep
 # Wheels, once per checkout: bash tools/device_wheels.sh (then carry [".whl"]).
 # (seedpick before pair or seeds: they run their seeds in the learner mode it found fastest;
 #  without it pair uses --seed_updates=auto, i.e. map on one GPU)
@@ -33,6 +33,34 @@ for s in $sections; do
       python tools/gpu_runs.py --out "$out" --tag "paper_${PAPER_CALL:-1}" --commit "${COMMIT:-unknown}" \
         --root "$PWD/runs/device" --resume --until_frames "${PAPER_UNTIL:-30000}" \
         --timeout $((${PAPER_END:-540} - SECONDS)) --grace 30 -- "${runs[@]}" ;;
+    paperbg)  # issue 23 on one held machine: PAPER_TASKS x PAPER_SEEDS x both methods, started once in a new
+      # process session so that they run on across calls (call again within the machine's 30 s warm window);
+      # each call sleeps to PAPER_PACK_AT s, then packs what the runs have written (OUT/paper_<call>.tar.gz);
+      # PAPER_STOP=1 sends SIGTERM (each run checkpoints after its chunk) and packs their final state
+      bg=/tmp/paper; mkdir -p "$bg"; call=$(( $(cat "$bg/.calls" 2>/dev/null || echo 0) + 1 )); echo $call > "$bg/.calls"
+      if [ ! -e "$bg/gpu_runs.out" ]; then
+        runs=()
+        for t in ${PAPER_TASKS:-x_shape v_shape trapezoid}; do for sd in ${PAPER_SEEDS:-0}; do for m in s2p_drqv2 drqv2; do
+          runs+=("--task=$t --method=$m --seed=$sd --frames=60000 --eval_every=5000 --eval_episodes=20")
+        done; done; done
+        python -c "import jax; jax.print_environment_info()" > "$bg/env_info.txt" 2>&1
+        echo "== paperbg: starting ${#runs[@]} runs ($(date +%T))"
+        setsid nohup python tools/gpu_runs.py --out "$bg" --tag paper_final --commit "${COMMIT:-unknown}" \
+          --root "$bg/runs" --timeout 3000 --grace 120 -- "${runs[@]}" > "$bg/gpu_runs.out" 2>&1 < /dev/null &
+        setsid nohup bash -c "while :; do nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used \
+          --format=csv,noheader >> $bg/gpu_util.csv; sleep 10; done" > /dev/null 2>&1 < /dev/null &
+      fi
+      if [ "${PAPER_STOP:-0}" = 1 ]; then
+        sleep $(( ${PAPER_PACK_AT:-400} - SECONDS > 0 ? ${PAPER_PACK_AT:-400} - SECONDS : 0 ))
+        echo "== paperbg call $call: SIGTERM to the runs ($(date +%T))"; pkill -TERM -f "experiments.run" || true
+        while pgrep -f "tools/gpu_runs.py" > /dev/null && [ $SECONDS -lt ${PAPER_KILL_AT:-560} ]; do sleep 2; done
+        pkill -KILL -f "experiments.run" || true; sleep 5
+        [ -e "$bg/paper_final.tar.gz" ] && cp "$bg/paper_final.tar.gz" "$out/" || python tools/gpu_runs.py --snapshot "$bg/runs" "$out" "paper_$call"
+      else
+        sleep $(( ${PAPER_PACK_AT:-570} - SECONDS > 0 ? ${PAPER_PACK_AT:-570} - SECONDS : 0 ))
+        echo "== paperbg call $call: packing ($(date +%T))"; python tools/gpu_runs.py --snapshot "$bg/runs" "$out" "paper_$call"
+      fi
+      cp "$bg/gpu_util.csv" "$bg/gpu_runs.out" "$bg/env_info.txt" "$out/" 2>/dev/null; tail -3 "$bg/gpu_util.csv" ;;
     cmdbuf)  # issue 24: S2P update (128 per scan, the loop's count) under XLA's command-buffer settings
       for f in "" "--xla_gpu_enable_command_buffer=" \
                "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"; do
