@@ -209,3 +209,38 @@ def test_learner_bench_times_s2p_sac():
 def test_learner_bench_times_maple():
     rows = bench_learner.main(["--agents", "maple", "--quick", "--batch", "4", "--res", "16", "--no_flops"])
     assert [r["agent"] for r in rows] == ["maple"] and rows[0]["finite"] and rows[0]["ms"] > 0
+
+
+def test_gpu_runs_snapshot_packs_runs_still_going_and_finished_ones(tmp_path):
+    """A detached launch (gpu_session.sh paperbg) is packed by later calls: a run still
+    going is marked running with its wall clock so far, a finished one keeps its rc."""
+    import sys
+    import tarfile
+    import time
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
+    import gpu_runs
+
+    root = tmp_path / "runs"
+    runs = []
+    for name in ("going", "done"):
+        (root / name).mkdir(parents=True)
+        (root / name / "metrics.jsonl").write_text(json.dumps({"frames": 2560, "eval_success": 0.5}) + "\n")
+        (root / f"{name}.log").write_text("line\n")
+        runs.append({"name": name, "logdir": str(root / name), "args": [f"--task={name}"],
+                     "log": str(root / f"{name}.log"), "t0": time.time() - 100, "pid": 1, "resumed": False})
+    (root / "launch.json").write_text(json.dumps({"commit": "abc", "device": "GPU", "date": "D",
+                                                  "code_digest": "d", "compile_cache_files_at_start": 0,
+                                                  "runs": runs}))
+    gpu_runs._write_rc(str(root), "done", 0, 42.0)
+    out = tmp_path / "out"
+    out.mkdir()
+    gpu_runs.main(["--snapshot", str(root), str(out), "snap"])
+    going = json.loads((root / "going" / "run.json").read_text())
+    done = json.loads((root / "done" / "run.json").read_text())
+    assert going["running"] and going["returncode"] is None and 99 <= going["wall_seconds"] < 200
+    assert not done["running"] and done["returncode"] == 0 and done["wall_seconds"] == 42.0
+    assert going["commit"] == "abc" and going["concurrent_runs"] == 2
+    with tarfile.open(out / "snap.tar.gz") as tar:
+        names = set(tar.getnames())
+    assert {"going/metrics.jsonl", "going/run.json", "done/run.json", "done/log_tail.txt"} <= names
