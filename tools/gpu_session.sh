@@ -37,6 +37,7 @@ for s in $sections; do
       # process session so that they run on across calls (call again within the machine's 30 s warm window);
       # each call sleeps to PAPER_PACK_AT s, then packs what the runs have written (OUT/paper_<call>.tar.gz);
       # PAPER_STOP=1 sends SIGTERM (each run checkpoints after its chunk) and packs their final state
+      # (the last call: PAPER_PACK_AT a little under the budget_left_s that the previous reply's lease gave)
       bg=/tmp/paper; mkdir -p "$bg"; call=$(( $(cat "$bg/.calls" 2>/dev/null || echo 0) + 1 )); echo $call > "$bg/.calls"
       if [ ! -e "$bg/gpu_runs.out" ]; then
         runs=()
