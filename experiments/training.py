@@ -474,14 +474,34 @@ def _scalar(x):
     return None if not math.isfinite(x) else round(x, 6)
 
 
-def _tb_writer(path: str):
-    """A TensorBoard writer if one imports without new dependencies, else None."""
-    for mod in ("tensorboardX", "torch.utils.tensorboard"):
+# TensorBoard writers, tried in order: tensorboardX is the `.[tb]` extra (numpy and protobuf
+# only); torch's serves where torch and tensorboard are installed anyway.
+TB_MODULES = ("tensorboardX", "torch.utils.tensorboard")
+
+
+def _tb_writer(path: str, log: Callable[[str], None] | None = None):
+    """A SummaryWriter from the first of TB_MODULES that is installed, else None (TensorBoard is
+    optional: metrics.jsonl has every scalar). One installed but failing is logged, not fatal."""
+    for mod in TB_MODULES:
         try:
             return importlib.import_module(mod).SummaryWriter(path)
-        except Exception:
-            continue
+        except ModuleNotFoundError as e:
+            if e.name == mod.split(".")[0]:
+                continue                   # not installed
+            why = e
+        except Exception as e:             # e.g. a protobuf it cannot use
+            why = e
+        (log or _log)(f"warning: {mod} is installed but its SummaryWriter failed "
+                      f"({type(why).__name__}: {' '.join(str(why).split())[:160]}); no tb/ from it")
     return None
+
+
+def tb_scalars(tb, lines: list[dict]) -> None:
+    """Every float of each metrics line as the scalar `seed<seed>/<key>` at step `frames`."""
+    for line in lines:
+        for k, v in line.items():
+            if isinstance(v, float):
+                tb.add_scalar(f"seed{line['seed']}/{k}", v, line["frames"])
 
 
 def write_gif(path: str, frames: np.ndarray, scale: int = 1, ms: int = 80) -> None:
@@ -769,8 +789,8 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
         dr = domain_randomization(cfg)
         if dr is not None:
             resolved["domain_randomization"] = dataclasses.asdict(dr)
-        tb = _tb_writer(os.path.join(run_dir, "tb"))
-        resolved["derived"]["tensorboard"] = "tb/" if tb is not None else "unavailable (no tensorboardX/torch)"
+        tb = _tb_writer(os.path.join(run_dir, "tb"), log)
+        resolved["derived"]["tensorboard"] = "tb/" if tb is not None else "unavailable (pip install '.[tb]')"
         if not resume:
             # before the compile: from here on the directory is a run that --resume continues
             _write_json_atomic(os.path.join(run_dir, "config.json"), resolved)
@@ -830,10 +850,7 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
                     fh.write(json.dumps(line) + "\n")
             n_lines += len(lines)
             if tb is not None:
-                for line in lines:
-                    for k, v in line.items():
-                        if isinstance(v, float) and k not in ("seed",):
-                            tb.add_scalar(f"seed{line['seed']}/{k}", v, line["frames"])
+                tb_scalars(tb, lines)
 
         def save(c: int) -> None:
             ckpt.save(c, state, {"chunk": c, "metrics_lines": n_lines, "frames": c * b.frames_per_chunk})
