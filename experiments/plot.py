@@ -1,11 +1,14 @@
-"""Success rate vs frames, mean +- std over seeds, one panel per task (the paper's Fig. rr_2).
+"""Success rate vs frames over seeds, one panel per task (the paper's Fig. rr_2).
 
     python -m experiments.plot RUN_DIR [RUN_DIR ...] --out=curves.png
     python -m experiments.plot RUN_DIR [RUN_DIR ...] --table     # the same numbers, as markdown
 
 Each RUN_DIR is an experiments.run directory (config.json + metrics.jsonl);
-runs of the same task and method (e.g. separate seed runs) are pooled. The
-gray dashed line marks mid-training, 30K of the paper's 60K frames, where it quotes its gaps.
+runs of the same task and method (e.g. separate seed runs) are pooled. With
+MIN_SEEDS_FOR_CI or more seeds a curve is the seeds' mean with a percentile-bootstrap
+95% confidence band (BOOTSTRAP_RESAMPLES resamples of the seeds, fixed RNG seed) over
+each seed as a thin line; with fewer, the mean with a +- std band. The gray dashed
+line marks mid-training, 30K of the paper's 60K frames, where it quotes its gaps.
 """
 from __future__ import annotations
 
@@ -29,6 +32,13 @@ METRICS = {"eval_success": "success rate (%)", "eval_return": "eval return"}
 # matplotlib's Agg canvas formats (FigureCanvasBase.get_supported_filetypes), checked before drawing
 IMAGE_FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff", "webp", "pgf",
                  "raw", "rgba")
+DPI = 200
+# Below 3 seeds a bootstrap band is the seeds themselves (2 seeds: 4 resamples), so it says
+# nothing a std band does not; from 3 on it is the band the curves carry.
+MIN_SEEDS_FOR_CI = 3
+BOOTSTRAP_RESAMPLES = 2000
+CI_LEVEL = 0.95
+BOOTSTRAP_SEED = 0
 
 
 def mid_training(last_frames: float) -> float:
@@ -127,14 +137,51 @@ def deviates(cfg: dict) -> bool:
     return any(_deviates(cfg, key) for key in DEVIATIONS)
 
 
-def aggregate(curves: dict):
-    """Mean and std over seeds on the frames every seed has (interpolated if they differ)."""
+def seed_matrix(curves: dict):
+    """(frames, values (seeds, frames)) on the frames every seed has (interpolated if they differ)."""
     grid = sorted(set.intersection(*(set(f.tolist()) for f, _ in curves.values())))
     if not grid:
         grid = sorted(set().union(*(f.tolist() for f, _ in curves.values())))
     grid = np.asarray(grid, float)
-    ys = np.stack([np.interp(grid, f, y) for f, y in curves.values()])
+    return grid, np.stack([np.interp(grid, f, y) for f, y in curves.values()])
+
+
+def aggregate(curves: dict):
+    """Mean and std over seeds on the frames every seed has (interpolated if they differ)."""
+    grid, ys = seed_matrix(curves)
     return grid, ys.mean(0), ys.std(0), len(curves)
+
+
+def bootstrap_ci(ys, resamples: int = BOOTSTRAP_RESAMPLES, level: float = CI_LEVEL,
+                 seed: int = BOOTSTRAP_SEED):
+    """Percentile-bootstrap confidence interval of the mean over seeds (axis 0), per column:
+    whole seeds are resampled with replacement, the same resamples for every column (a
+    seed's curve stays one draw), from a fixed RNG seed so a figure redraws identically."""
+    ys = np.asarray(ys, float)
+    idx = np.random.default_rng(seed).integers(0, len(ys), (resamples, len(ys)))
+    means = ys[idx].mean(1)
+    tail = 100 * (1 - level) / 2
+    return np.percentile(means, tail, axis=0), np.percentile(means, 100 - tail, axis=0)
+
+
+def band(curves: dict):
+    """(frames, mean, lo, hi, kind) of a curve: kind "ci" (bootstrap band) with
+    MIN_SEEDS_FOR_CI or more seeds, else "std" (mean +- std)."""
+    x, ys = seed_matrix(curves)
+    mean = ys.mean(0)
+    if len(ys) >= MIN_SEEDS_FOR_CI:
+        return (x, mean, *bootstrap_ci(ys), "ci")
+    return x, mean, mean - ys.std(0), mean + ys.std(0), "std"
+
+
+def band_caption(kinds) -> str:
+    """The legend's title: what the shaded bands are, for the kinds drawn ("ci", "std")."""
+    ci = (f"shaded: bootstrap {CI_LEVEL:.0%} CI of the mean over seeds ({BOOTSTRAP_RESAMPLES} resamples), "
+          f"thin lines: the seeds")
+    std = "shaded: mean +- std over seeds"
+    if "ci" in kinds and "std" in kinds:
+        return f"{ci} (n >= {MIN_SEEDS_FOR_CI}); {std} (n < {MIN_SEEDS_FOR_CI})"
+    return ci if "ci" in kinds else std
 
 
 def legend_label(label: str, seeds: dict) -> str:
@@ -161,15 +208,19 @@ def group_runs(run_dirs, metric: str = "eval_success"):
 
 def table(run_dirs, metric: str = "eval_success") -> str:
     """One markdown table per task: each eval point, per method the seeds' values
-    (s0 / s1 / ...) and their mean +- population std, as the plot draws them."""
+    (s0 / s1 / ...) and their mean +- population std, and for a method with
+    MIN_SEEDS_FOR_CI or more seeds the bootstrap CI of the mean at points where that
+    many have a value, as the plot draws them."""
     groups, _ = group_runs(run_dirs, metric)
     out = []
     for task in sorted(groups):
         labels = sorted(l for l, c in groups[task].items() if c)
         frames = sorted(set().union(*(f.tolist() for l in labels for f, _ in groups[task][l].values())))
+        ci = {l: len(groups[task][l]) >= MIN_SEEDS_FOR_CI for l in labels}
         out += [f"{task}:", "", "| frames | " + " | ".join(
-            f"{l} ({'/'.join(f's{s}' for s in sorted(groups[task][l]))}) | mean +- std" for l in labels) + " |",
-                "|---:|" + "---|---:|" * len(labels)]
+            f"{l} ({'/'.join(f's{s}' for s in sorted(groups[task][l]))}) | mean +- std"
+            + (f" | {CI_LEVEL:.0%} CI" if ci[l] else "") for l in labels) + " |",
+                "|---:|" + "".join("---|---:|" + ("---:|" if ci[l] else "") for l in labels)]
         by_seed = {l: [dict(zip(x.tolist(), y.tolist())) for _, (x, y) in sorted(groups[task][l].items())]
                    for l in labels}                       # label -> per seed {frames: value}
         for f in frames:
@@ -180,6 +231,9 @@ def table(run_dirs, metric: str = "eval_success") -> str:
                 cells.append(" / ".join("-" if v is None else f"{v:.2f}" for v in vals))
                 cells.append("-" if not got else f"{np.mean(got):.2f} +- {np.std(got):.2f}"
                              + ("" if len(got) == len(vals) else f" (n={len(got)})"))
+                if ci[l]:
+                    lo, hi = bootstrap_ci(np.array(got)[:, None]) if len(got) >= MIN_SEEDS_FOR_CI else (None, None)
+                    cells.append("-" if lo is None else f"[{lo[0]:.2f}, {hi[0]:.2f}]")
             out.append(f"| {f / 1e3:.1f}K | " + " | ".join(cells) + " |")
         out.append("")
     return "\n".join(out)
@@ -208,23 +262,28 @@ def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_succe
     cols = min(5, len(tasks))
     rows = math.ceil(len(tasks) / cols)
     longest = max(len(l) + len(" (n=10)") for g in groups.values() for l in g)
-    width = max(3.2 * cols, longest / 12, len(title or "") / 10)  # room for one legend column
+    caption = band_caption({"ci" if len(c) >= MIN_SEEDS_FOR_CI else "std" for g in groups.values()
+                            for c in g.values() if c})
+    width = max(3.2 * cols, longest / 12, len(title or "") / 10, len(caption) / 16)  # legend, its title
     fig, axes = plt.subplots(rows, cols, figsize=(width, 2.6 * rows), squeeze=False)
     styles = line_styles(methods)
+    k = 100 if metric == "eval_success" else 1
     for ax, task in zip(axes.flat, tasks):
         fmax = 0.0
         for label, curves in sorted(groups[task].items()):
             if not curves:
                 continue
-            x, mean, std, n = aggregate(curves)
+            x, mean, lo, hi, kind = band(curves)
             method, _ = methods[label]
             c = COLORS.get(method)
             if metric == "eval_success":
-                lo, hi, k = np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), 100
-            else:
-                lo, hi, k = mean - std, mean + std, 1
-            ax.plot(x / 1e3, k * mean, color=c, label=f"{label} (n={n})", lw=1.6, ls=styles[label])
-            ax.fill_between(x / 1e3, k * lo, k * hi, color=c, alpha=0.2, lw=0)
+                lo, hi = np.clip(lo, 0, 1), np.clip(hi, 0, 1)
+            if kind == "ci":                           # each seed, thin, under the band
+                for f, y in curves.values():
+                    ax.plot(f / 1e3, k * y, color=c, lw=0.6, alpha=0.45, ls=styles[label], zorder=1.5)
+            ax.plot(x / 1e3, k * mean, color=c, label=f"{label} (n={len(curves)})", lw=1.6, ls=styles[label],
+                    zorder=3)
+            ax.fill_between(x / 1e3, k * lo, k * hi, color=c, alpha=0.2, lw=0, zorder=2)
             fmax = max(fmax, x.max())
         if fmax:
             ax.axvline(mid_training(fmax) / 1e3, color="gray", ls="--", lw=1)
@@ -245,12 +304,13 @@ def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_succe
     handles, labels = list(legend.values()), [legend_label(lab, seeds) for lab in legend]
     per_row = int(14 * fig.get_figwidth()) // (max(map(len, labels)) + 6)   # ~14 small chars per inch
     ncol = max(1, min(len(labels), cols, per_row))
-    fig.legend(handles, labels, loc="lower center", ncol=ncol, frameon=False, fontsize="small")
-    legend_rows = math.ceil(len(labels) / ncol)
     if title:
         fig.suptitle(title)
-    fig.tight_layout(rect=(0, (0.08 if rows == 1 else 0.04) * legend_rows, 1, 1))
-    fig.savefig(out, dpi=130)
+    fig.tight_layout()
+    # below the panels, hanging off the figure's bottom edge; bbox_inches="tight" takes it in
+    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=ncol, frameon=False,
+               fontsize="small", title=caption, title_fontsize="x-small")
+    fig.savefig(out, dpi=DPI, bbox_inches="tight")
     plt.close(fig)
     return out
 

@@ -250,8 +250,12 @@ def test_plot_pools_seeds_per_task_and_method(tmp_path):
     lines = plot.table(dirs).splitlines()
     assert lines[0] == "square:" and "x_shape:" in lines
     row = next(l for l in lines if l.startswith("| 30.0K"))       # square, 30K: s2p 1.0 / 1.0 / 1.0, drqv2 .5/.55/.6
-    assert row == "| 30.0K | 0.50 / 0.55 / 0.60 | 0.55 +- 0.04 | 1.00 / 1.00 / 1.00 | 1.00 +- 0.00 |"
-    assert "DrQ-v2 (s0/s1/s2) | mean +- std | S2P-DrQ-v2 (s0/s1/s2)" in lines[2]
+    # (3 seeds: the bootstrap CI of the mean is their range wherever one resample in 27 is
+    # all one seed, more than the 2.5% tail)
+    assert row == ("| 30.0K | 0.50 / 0.55 / 0.60 | 0.55 +- 0.04 | [0.50, 0.60] | 1.00 / 1.00 / 1.00 | 1.00 +- 0.00 "
+                   "| [1.00, 1.00] |")
+    assert "DrQ-v2 (s0/s1/s2) | mean +- std | 95% CI | S2P-DrQ-v2 (s0/s1/s2)" in lines[2]
+    assert lines[3] == "|---:|---|---:|---:|---|---:|---:|"
     # a run cut short (S2P, square: seed 2 at 30K, the others at 40K) leaves its later evals empty
     cut = tmp_path / "cut"
     cut.mkdir()
@@ -261,8 +265,9 @@ def test_plot_pools_seeds_per_task_and_method(tmp_path):
     (cut / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines_in
                                                if x["frames"] <= (30_000 if x["seed"] == 2 else 40_000)))
     rows = plot.table([str(cut), str(tmp_path / "square_drqv2")]).splitlines()
-    assert "| 40.0K | 0.67 / 0.72 / 0.77 | 0.72 +- 0.04 | 1.00 / 1.00 / - | 1.00 +- 0.00 (n=2) |" in rows
-    assert "| 60.0K | 1.00 / 1.00 / 1.00 | 1.00 +- 0.00 | - / - / - | - |" in rows
+    assert ("| 40.0K | 0.67 / 0.72 / 0.77 | 0.72 +- 0.04 | [0.67, 0.77] | 1.00 / 1.00 / - | 1.00 +- 0.00 (n=2) "
+            "| - |") in rows
+    assert "| 60.0K | 1.00 / 1.00 / 1.00 | 1.00 +- 0.00 | [1.00, 1.00] | - / - / - | - | - |" in rows
     # the mid-training line: 30K of the paper's 60K, also for runs cut at 30K; half a short run
     assert plot.mid_training(61_440) == plot.mid_training(30_720) == 30_000
     assert plot.mid_training(800) == 400
@@ -280,6 +285,73 @@ def test_plot_pools_seeds_per_task_and_method(tmp_path):
     assert plot.legend_label("S2P", {"trapezoid": {"S2P": 1}, "x_shape": {"S2P": 2}}) == \
         "S2P (n: trapezoid 1, x-shape 2)"
     assert plot.method_label({"method": "drqv2"}) == "DrQ-v2" and not plot.deviates({"method": "drqv2"})
+
+
+def _seed_runs(root, task, method, seeds, curve):
+    """One run directory per seed (as separate seed runs are), eval_success = curve(seed, frames)."""
+    import json
+    dirs = []
+    for seed in seeds:
+        d = root / f"{task}_{method}_s{seed}"
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({"run": {"task": task, "method": method}}))
+        (d / "metrics.jsonl").write_text("".join(
+            json.dumps({"frames": f, "seed": seed, "eval_success": curve(seed, f)}) + "\n"
+            for f in range(0, 60_001, 10_000)))
+        dirs.append(str(d))
+    return dirs
+
+
+def test_plot_bootstrap_band_with_three_seeds_std_with_two(tmp_path, monkeypatch):
+    import matplotlib.pyplot as plt
+    from PIL import Image
+    from experiments import plot
+    noisy = lambda s, f: float(np.clip(f / 60_000 + 0.1 * ((s * 7 + f // 10_000 * 3) % 5 - 2), 0, 1))  # noqa: E731
+    three = _seed_runs(tmp_path, "trapezoid", "s2p_drqv2", (0, 1, 2), noisy)
+    two = _seed_runs(tmp_path, "trapezoid", "drqv2", (0, 1), noisy)
+    groups, _ = plot.group_runs(three + two)
+    x, mean, lo, hi, kind = plot.band(groups["trapezoid"]["S2P-DrQ-v2"])
+    ys = np.array([[noisy(s, f) for f in x] for s in (0, 1, 2)])
+    assert kind == "ci" and len(x) == 7
+    assert np.all(lo >= ys.min(0) - 1e-12) and np.all(hi <= ys.max(0) + 1e-12)
+    assert np.all(lo <= mean) and np.all(mean <= hi) and np.any(hi > lo)
+    np.testing.assert_array_equal(plot.band(groups["trapezoid"]["S2P-DrQ-v2"])[2], lo)   # fixed RNG seed
+    x2, mean2, lo2, hi2, kind2 = plot.band(groups["trapezoid"]["DrQ-v2"])
+    ys2 = np.array([[noisy(s, f) for f in x2] for s in (0, 1)])
+    assert kind2 == "std"
+    np.testing.assert_allclose(hi2, ys2.mean(0) + ys2.std(0))
+
+    figs = []
+    monkeypatch.setattr(plt, "close", figs.append)             # keep the figure to look at
+    out = plot.plot(three + two, str(tmp_path / "fig.png"))
+    assert Image.open(out).info["dpi"][0] >= 199.5
+    (ax, *_), = [f.axes for f in figs]
+    seeds_drawn = [l for l in ax.get_lines() if l.get_linewidth() == 0.6]
+    assert len(seeds_drawn) == 3                               # only the 3-seed method's seeds
+    assert {tuple(l.get_ydata()) for l in seeds_drawn} == {tuple(100 * y) for y in ys}
+    s2p_band = ax.collections[1].get_paths()[0].vertices[:, 1]   # sorted labels: DrQ-v2 first
+    assert s2p_band.min() >= 100 * ys.min() - 1e-9 and s2p_band.max() <= 100 * ys.max() + 1e-9
+    legend = figs[0].legends[0]
+    assert legend.get_title().get_text() == plot.band_caption({"ci", "std"})
+    assert "bootstrap 95% CI" in legend.get_title().get_text() and "(n < 3)" in legend.get_title().get_text()
+    figs[0].canvas.draw()
+    assert legend.get_window_extent().y1 <= ax.get_tightbbox().y0    # below the panels, not over them
+    assert [t.get_text() for t in legend.get_texts()] == ["DrQ-v2 (n=2)", "S2P-DrQ-v2 (n=3)"]
+    rows = plot.table(three + two).splitlines()
+    assert rows[2] == "| frames | DrQ-v2 (s0/s1) | mean +- std | S2P-DrQ-v2 (s0/s1/s2) | mean +- std | 95% CI |"
+
+
+def test_bootstrap_ci_is_the_percentile_bootstrap_of_the_mean():
+    import itertools
+    from experiments import plot
+    vals = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
+    lo, hi = plot.bootstrap_ci(np.stack([vals, vals[::-1]], 1))     # two columns, seeds on axis 0
+    # every one of the 5**5 resamples, equally likely: the exact bootstrap distribution
+    exact = np.sort([vals[list(i)].mean() for i in itertools.product(range(5), repeat=5)])
+    want = np.percentile(exact, [2.5, 97.5])
+    np.testing.assert_allclose([lo[0], hi[0]], want, atol=0.03)
+    np.testing.assert_allclose([lo[1], hi[1]], want, atol=0.03)
+    assert 0 < lo[0] < 0.5 < hi[0] < 1                          # narrower than the seeds' range
 
 
 @pytest.mark.parametrize("preset", ["default", "smoke", "shaped", "fig_benchmark", "fig_force", "ablation_ar",
