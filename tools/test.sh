@@ -15,7 +15,7 @@ t0=$(date +%s)
 rm -rf "$venv"
 python3 -m venv "$venv"
 # (this machine's pip config names local index folders that may not exist: drop those warnings)
-"$venv/bin/python" -m pip install -q -c constraints.txt -e ".[test,notebooks]" \
+"$venv/bin/python" -m pip install -q -c constraints.txt -e ".[test,notebooks,tb]" \
   2> >(grep -v "^WARNING: Location 'file:" >&2) \
   || { echo "error: installing the project into $venv failed" >&2; exit 1; }
 echo "fresh test environment $venv: $(( $(date +%s) - t0 )) s" \
