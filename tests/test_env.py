@@ -162,7 +162,7 @@ def test_reset_ranges():
 
 def test_yaw_at_its_limit_moves_only_back():
     """At yaw_limit, a yaw action of the limit's sign changes nothing and the opposite sign
-    turns back by yaw_action_scale per unit: the trap of docs/learning.md, "Issue 6"."""
+    turns back by yaw_action_scale per unit: the trap of docs/learning.md, finding 1."""
     env = make_env()
     cfg = env.config
     step = jitted_step(env)
