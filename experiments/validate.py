@@ -1,9 +1,12 @@
 """One-line checks of command-line values, run before anything compiles.
 
-Every CLI (run, oracle, plot, serve) parses with `Parser` and checks values
-here, so a bad value is one line `error: ...` naming it and the allowed ones,
-exit code 1, no traceback, before jax compiles
-anything and before any file is written.
+Every CLI (experiments.run, oracle, plot, serve, bench and the probes, tools/*.py)
+parses with `Parser` and checks values here, so a bad value is one line
+`error: ...` naming it and the allowed ones, exit code 1, no traceback, before jax
+compiles anything and before any file is written. One flag style everywhere
+(docs/training.md, "Command-line conventions"): booleans via `bool_flag`
+(`--x` / `--no_x`, `--x=true|false` accepted), `[default: ...]` in every --help,
+`--task` for exactly one task and `--tasks` where several are allowed.
 """
 from __future__ import annotations
 
@@ -11,6 +14,7 @@ import argparse
 import errno
 import math
 import os
+import sys
 import tempfile
 
 from mjx_envs import shapes
@@ -33,15 +37,164 @@ def task(name: str) -> str:
     return name
 
 
-class Parser(argparse.ArgumentParser):
-    """argparse with its errors as one line: the error, then where the usage is.
+def _show(value) -> str:
+    """A default as the command line spells it: true/false, lists space-separated."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, (list, tuple)):
+        return " ".join(_show(v) for v in value)
+    return str(value)
 
-    (argparse's own form prints the whole usage, 30+ lines for experiments.run,
-    with the error last.)
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Every option's help ends in `[default: ...]` (the one convention of every CLI).
+
+    An option whose help already says `[default: ...]` (a default that depends on
+    the preset or the backend, or None with a meaning) keeps its text; any other
+    option with a default gets `[default: VALUE]` appended. Descriptions keep their
+    line breaks.
     """
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if ("[default:" in text or not action.option_strings or action.required
+                or action.default is None or action.default is argparse.SUPPRESS):
+            return text
+        return f"{text} [default: {_show(action.default).replace('%', '%%')}]".lstrip()
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse with its errors as one line, `[default: ...]` in every option's help, and
+    `bool_flag` booleans (`--flag`, `--no_flag`, `--flag=true|false`).
+
+    (argparse's own error form prints the whole usage, 30+ lines for
+    experiments.run, with the error last.)
+    """
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+        self._bool_flags: dict[str, _BoolFlag] = {}
 
     def error(self, message):
         raise UsageError(f"{' '.join(message.split())} (usage: {self.prog} --help)")
+
+    def parse_known_args(self, args=None, namespace=None):
+        args = sys.argv[1:] if args is None else list(args)
+        return super().parse_known_args(self._spell_bools(args), namespace)
+
+    def _spell_bools(self, args: list[str]) -> list[str]:
+        """`--flag=true|false` (the form of older commands) as `--flag` / `--no_flag`."""
+        out = []
+        for i, arg in enumerate(args):
+            if arg == "--":
+                return out + args[i:]
+            name, eq, value = arg.partition("=")
+            action = self._bool_flags.get(name)
+            if not eq or action is None:
+                out.append(arg)
+            elif name == action.negative:
+                self.error(f"{name} takes no value (got {arg!r}); use {name} or {action.positive}=false")
+            else:
+                out += [action.positive if v else action.negative for v in action.values(value, self)]
+        return out
+
+
+class _BoolFlag(argparse.Action):
+    """`--flag` sets True, `--no_flag` False; a sweep flag collects a list ([False, True] ...)."""
+
+    def __init__(self, option_strings, dest, default=None, sweep=False, help=None):
+        super().__init__(option_strings, dest, nargs=0, default=default, help=help)
+        self.positive, self.negative, self.sweep = option_strings[0], option_strings[1], sweep
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        value = option_string != self.negative
+        if not self.sweep:
+            setattr(namespace, self.dest, value)
+            return
+        got = getattr(namespace, self.dest, None)
+        got = list(got) if isinstance(got, list) else []
+        setattr(namespace, self.dest, got + [value] * (value not in got))
+
+    def format_usage(self):
+        return " | ".join(self.option_strings)
+
+    def values(self, text: str, parser) -> list[bool]:
+        words = text.split(",") if self.sweep else [text]
+        bad = [w for w in words if w.lower() not in BOOL_WORDS]
+        if bad or not words:
+            many = ", comma-separated" if self.sweep else ""
+            parser.error(f"{self.positive}={text!r} is not a boolean; allowed: true, false{many} "
+                         f"(or {self.positive} / {self.negative})")
+        return [BOOL_WORDS[w.lower()] for w in words]
+
+
+BOOL_WORDS = {"true": True, "false": False}
+
+
+def bool_flag(parser: Parser, name: str, default: bool | None = False, help: str = "",
+              sweep: bool = False) -> None:
+    """A boolean option of every CLI: `--NAME` (true), `--no_NAME` (false), and, as older
+    commands spell it, `--NAME=true` / `--NAME=false`; any other value is a one-line error.
+
+    default None: absent means "not given" (the preset's value; say it in `help` as
+    `[default: ...]`). sweep=True: a list of the values given, in order, for
+    benchmarks that sweep both (`--NAME=false,true`, or `--no_NAME --NAME`); absent:
+    `default`.
+    """
+    if not isinstance(parser, Parser):
+        raise TypeError("bool_flag needs a validate.Parser (it spells --NAME=true|false)")
+    action = parser.add_argument(f"--{name}", f"--no_{name}", dest=name, action=_BoolFlag,
+                                 default=default, sweep=sweep, help=help)
+    parser._bool_flags[action.positive] = parser._bool_flags[action.negative] = action
+
+
+def by_backend(value, gpu, cpu):
+    """`value` if it was given (not None), else the GPU-sized or the CPU-sized default
+    for jax's default backend (jax starts here: call it after parsing)."""
+    if value is not None:
+        return value
+    import jax
+    return cpu if jax.default_backend() == "cpu" else gpu
+
+
+def backend_default(gpu, cpu) -> str:
+    """The help text of a `by_backend` default."""
+    return f"[default: {_show(gpu)} on GPU, {_show(cpu)} on CPU]"
+
+
+def tasks_flag(parser: Parser, default, allow_all: bool = False, help: str = "") -> None:
+    """`--tasks A B ...` where several tasks are allowed (`--task` is for exactly one).
+
+    `--task=A[,B..]`, the spelling of older commands of these CLIs, still parses
+    (hidden from --help) into the same list. Names are checked at parse time.
+    """
+    allowed = list(shapes.TASKS) + (["all"] if allow_all else [])
+    text = help or f"peg/hole tasks, space-separated; of {', '.join(allowed)}"
+    parser.add_argument("--tasks", nargs="+", default=list(default), type=_task_or_all(allow_all),
+                        metavar="TASK", help=text)
+    parser.add_argument("--task", dest="tasks", type=_comma_tasks(allow_all), help=argparse.SUPPRESS)
+
+
+def _task_or_all(allow_all: bool):
+    def check(name: str) -> str:
+        return name if allow_all and name == "all" else task(name)
+    return check
+
+
+def _comma_tasks(allow_all: bool):
+    one = _task_or_all(allow_all)
+    return lambda text: [one(t) for t in text.split(",")]
+
+
+def expand_tasks(names) -> list[str]:
+    """`--tasks` with 'all' replaced by every task (order kept, no repeats)."""
+    out: list[str] = []
+    for n in names:
+        for t in (shapes.TASKS if n == "all" else (n,)):
+            if t not in out:
+                out.append(t)
+    return out
 
 
 def _is_int(value) -> bool:
