@@ -1,29 +1,46 @@
-"""Throughput benchmarks: `python -m experiments.bench {env,render,learner} [flags]`.
+"""Throughput benchmarks: `python -m experiments.bench {env,render,learner,train} [flags]`.
 
 Each sub-benchmark is its own module (experiments.bench_env, bench_render,
-bench_learner); flags after the name go to it. Numbers go to docs/benchmarks.md
+bench_learner, bench_train); flags after the name go to it
+(`python -m experiments.bench env --help`). Numbers go to docs/benchmarks.md
 with device, date, command and config.
 """
 from __future__ import annotations
 
 import mjx_envs  # noqa: F401  (XLA flags before jax)
 
+import argparse
 import importlib
 import sys
 
-BENCHES = ("env", "render", "learner", "train")
+from experiments import validate
+
+# name -> what it measures (the first line of its module's docstring, kept here so --help imports nothing)
+BENCHES = {"env": "control steps/s of the batched env (physics, no rendering)",
+           "render": "frames/s of the JAX renderer",
+           "learner": "ms, FLOPs and TFLOP/s per learner update",
+           "train": "end-to-end training throughput and its split"}
+
+
+def _parser() -> validate.Parser:
+    p = validate.Parser(prog="python -m experiments.bench", description=__doc__.split("\n")[0],
+                        epilog="benchmarks:\n" + "\n".join(f"  {k:8s} {v}" for k, v in BENCHES.items())
+                               + "\n\n`python -m experiments.bench NAME --help` lists NAME's flags.")
+    p.add_argument("benchmark", choices=list(BENCHES), help="which benchmark (below)")
+    p.add_argument("flags", nargs=argparse.REMAINDER, help="its flags")
+    return p
 
 
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in BENCHES:
-        got = argv[0] if argv else "nothing"
-        raise SystemExit(f"error: unknown benchmark {got!r}; allowed: {', '.join(BENCHES)}")
+        _parser().parse_args(argv)          # --help (exit 0), or a one-line error naming the benchmarks
+        raise validate.UsageError(f"unknown benchmark {argv[0]!r}; allowed: {', '.join(BENCHES)}")
     try:
         module = importlib.import_module(f"experiments.bench_{argv[0]}")
     except ModuleNotFoundError as e:
         raise SystemExit(f"error: benchmark {argv[0]!r} is not available yet ({e.name})") from None
-    module.main(argv[1:])
+    return module.main(argv[1:])
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Control steps/s of the batched env (OSC substeps included, no rendering).
 
-    python -m experiments.bench_env --num_envs 64 1024 4096 [--task=trapezoid]
+    python -m experiments.bench env --num_envs 64 1024 4096 [--task=trapezoid]
         [--substeps=8] [--timestep=0.005] [--iterations=10] [--steps=20]
 
 Times jit(scan(vmap(step))) over `--steps` control steps with random actions,
@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import mjx_envs  # noqa: F401  (XLA flags before jax)
 
-import argparse
 import datetime
 import time
 
 import jax
 import jax.numpy as jnp
 
+from experiments import validate
 from mjx_envs import env as env_lib
 
 
@@ -47,16 +47,27 @@ def bench(task: str, num_envs: int, steps: int, **env_overrides) -> dict:
             "blowups": int(blowups.sum()), "contact_steps": int((out.metrics["contact_force"] > 0).sum())}
 
 
+GPU_NUM_ENVS, CPU_NUM_ENVS = [64, 1024, 4096], [16, 64]
+
+
+def _parser():
+    p = validate.Parser(prog="python -m experiments.bench env", description=__doc__)
+    p.add_argument("--num_envs", type=int, nargs="+", default=None,
+                   help="batch sizes timed, space-separated " + validate.backend_default(GPU_NUM_ENVS, CPU_NUM_ENVS))
+    p.add_argument("--task", default="trapezoid", help="peg/hole task")
+    p.add_argument("--steps", type=int, default=20, help="control steps per timed rollout")
+    p.add_argument("--substeps", type=int, default=env_lib.EnvConfig.substeps, help="physics steps per control step")
+    p.add_argument("--timestep", type=float, default=env_lib.EnvConfig.timestep, help="physics timestep in s")
+    p.add_argument("--iterations", type=int, default=env_lib.EnvConfig.solver_iterations, help="solver iterations")
+    p.add_argument("--ls_iterations", type=int, default=env_lib.EnvConfig.ls_iterations,
+                   help="line-search iterations")
+    return p
+
+
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--num_envs", type=int, nargs="+", default=[64, 1024, 4096])
-    p.add_argument("--task", default="trapezoid")
-    p.add_argument("--steps", type=int, default=20)
-    p.add_argument("--substeps", type=int, default=env_lib.EnvConfig.substeps)
-    p.add_argument("--timestep", type=float, default=env_lib.EnvConfig.timestep)
-    p.add_argument("--iterations", type=int, default=env_lib.EnvConfig.solver_iterations)
-    p.add_argument("--ls_iterations", type=int, default=env_lib.EnvConfig.ls_iterations)
-    args = p.parse_args(argv)
+    args = _parser().parse_args(argv)
+    validate.task(args.task)
+    args.num_envs = validate.by_backend(args.num_envs, GPU_NUM_ENVS, CPU_NUM_ENVS, "num_envs")
     print(f"# bench env  {datetime.date.today()}  device={jax.devices()[0].device_kind}  task={args.task} "
           f"timestep={args.timestep} substeps={args.substeps} iterations={args.iterations}/{args.ls_iterations}")
     print(f"{'num_envs':>8} {'ctrl steps/s':>13} {'ms/step':>9} {'compile s':>10} {'blowups':>8}")

@@ -1,9 +1,9 @@
 """Learner throughput: ms per update, FLOPs per update, achieved TFLOP/s.
 
-    python -m experiments.bench_learner                # GPU: batch 256, 96x96, 50 updates
-    python -m experiments.bench_learner --quick        # CPU smoke run
-    python -m experiments.bench_learner --conv_dtype float32,bfloat16
-    python -m experiments.bench_learner --precision default,float32 --profile /tmp/prof
+    python -m experiments.bench learner                # GPU: batch 256, 96x96, 50 updates
+    python -m experiments.bench learner --quick        # CPU smoke run
+    python -m experiments.bench learner --conv_dtype float32,bfloat16 --augment_at_gather=false,true
+    python -m experiments.bench learner --precision default,float32 --profile /tmp/prof
 
 Times `update_many` (sample -> augment -> critic -> actor -> Polyak, in one
 lax.scan of --updates updates, state donated), block_until_ready, compile
@@ -15,7 +15,6 @@ parameter policies; paper-default widths.
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import json
@@ -27,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import profile_trace
+from experiments import profile_trace, validate
 from s2p_jax import replay as R, train
 from s2p_jax.agents import common, drqv2, maple, s2p_drqv2, s2p_sac, svea
 
@@ -154,35 +153,41 @@ def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, preci
                 compile_s=compile_s, finite=bool(np.isfinite(np.asarray(m["critic_loss"])).all()))
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(prog="bench_learner", description=__doc__.splitlines()[0])
+def _parser():
+    p = validate.Parser(prog="python -m experiments.bench learner", description=__doc__)
     p.add_argument("--agents", default="s2p,drqv2", help=f"comma list of {', '.join(AGENTS)}")
     p.add_argument("--conv_dtype", default="float32", help="comma list: float32,bfloat16")
     p.add_argument("--conv_impl", default="auto",
                    help="comma list: xla | im2col | auto (im2col on CPU, else xla)")
-    p.add_argument("--batch", type=int, default=256)
-    p.add_argument("--res", type=int, default=96)
-    p.add_argument("--updates", type=int, default=50)
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--batch", type=int, default=256, help="replay batch per update")
+    p.add_argument("--res", type=int, default=96, help="image side in pixels")
+    p.add_argument("--updates", type=int, default=50, help="updates per timed scan")
+    p.add_argument("--repeats", type=int, default=3, help="timed scans (median)")
     p.add_argument("--precision", default="default",
                    help="comma list of jax_default_matmul_precision values: default, "
                         "tensorfloat32, float32 (true f32), bfloat16")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="trace one extra scan per config into DIR/<agent>_<conv>_<precision> "
-                        "and print where the device time goes")
-    p.add_argument("--augment_at_gather", default="default",
-                   help="comma list of default | on | off: the random shift as a crop in the replay "
-                        "gather (frames stored padded) or on the sampled batch")
+                        "and print where the device time goes [default: no trace]")
+    validate.bool_flag(p, "augment_at_gather", default=None, sweep=True,
+                       help="the random shift as a crop in the replay gather (frames stored padded) or on "
+                            "the sampled batch; --augment_at_gather=false,true times both "
+                            "[default: the agent config's]")
     p.add_argument("--num_seeds", default="1",
                    help="comma list: seeds vmapped in one update (per-seed agent and replay, as the "
                         "train loop); ms is per vmapped update, TFLOP/s counts all seeds")
     p.add_argument("--seed_updates", default="vmap",
                    help="comma list of vmap | map: how several seeds' updates run (train's "
                         "--seed_updates); ignored for 1 seed")
-    p.add_argument("--json", default=None, metavar="FILE", help="also write the rows to FILE")
-    p.add_argument("--no_flops", action="store_true",
-                   help="skip the FLOP count (an XLA:CPU compile per config)")
-    p.add_argument("--quick", action="store_true", help="2 updates x 1 repeat (CPU smoke run)")
+    p.add_argument("--json", default=None, metavar="FILE", help="also write the rows to FILE [default: none]")
+    validate.bool_flag(p, "flops", default=True,
+                       help="count FLOPs (an XLA:CPU compile per config; --no_flops skips it)")
+    validate.bool_flag(p, "quick", help="2 updates x 1 repeat (CPU smoke run)")
+    return p
+
+
+def main(argv=None):
+    p = _parser()
     a = p.parse_args(argv)
     if a.quick:
         a.updates, a.repeats = 2, 1
@@ -191,16 +196,13 @@ def main(argv=None):
     dev = jax.devices()[0]
     print(f"# jax {jax.__version__} on {dev.platform}:{getattr(dev, 'device_kind', '?')}, "
           f"batch {a.batch}, {a.res}x{a.res}, {a.updates} updates/scan, median of {a.repeats}")
-    gathers = {"default": None, "on": True, "off": False}
     for ag in a.agents.split(","):
         if ag not in AGENTS:
             p.error(f"--agents {ag!r}: use one of {', '.join(AGENTS)}")
     for m in a.seed_updates.split(","):
         if m not in train.SEED_UPDATES:
             p.error(f"--seed_updates {m!r}: use one of {', '.join(train.SEED_UPDATES)}")
-    for g in a.augment_at_gather.split(","):
-        if g not in gathers:
-            p.error(f"--augment_at_gather {g!r}: use default, on or off")
+    gathers = a.augment_at_gather or [None]      # None: the agent config's default
     hdr = f"{'agent':7} {'seeds':>5} {'mode':4} {'conv':9} {'impl':8} {'gather':6} {'precision':13} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
     print(hdr)
     print("-" * len(hdr))
@@ -209,14 +211,15 @@ def main(argv=None):
         for impl in impls:
             for dt in a.conv_dtype.split(","):
                 combos = [(x, y, int(z), m) for x in a.precision.split(",")
-                          for y in a.augment_at_gather.split(",")
+                          for y in gathers
                           for z in a.num_seeds.split(",")
                           for m in (a.seed_updates.split(",") if int(z) > 1 else ["-"])]
                 for prec, g, ns, mode in combos:
-                    pdir = (os.path.join(a.profile, f"{agent}_{impl}_{dt}_{prec}_{g}"
+                    gname = {None: "default", True: "on", False: "off"}[g]
+                    pdir = (os.path.join(a.profile, f"{agent}_{impl}_{dt}_{prec}_{gname}"
                                          + (f"_x{ns}{mode}" if ns > 1 else "")) if a.profile else None)
                     r = bench_one(agent, dt, impl, a.batch, a.res, a.updates, a.repeats, prec,
-                                  pdir, not a.no_flops, gathers[g], ns,
+                                  pdir, a.flops, g, ns,
                                   mode if ns > 1 else "vmap")
                     rows.append(r)
                     gather = "on" if r["augment_at_gather"] else "off"

@@ -1,6 +1,6 @@
 """Frames/s of the JAX renderer: vmapped render of N envs at 96x96.
 
-python -m experiments.bench_render --num_envs 64 1024 4096 [--task=square]
+python -m experiments.bench render --num_envs 64 1024 4096 [--task=square]
     [--shadows] [--chunk=512] [--quick]
 Times jit(vmap(render)) with block_until_ready; first_call_s = compile + one
 run, excluded from ms/batch (median of --reps). --chunk renders envs in
@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import mjx_envs  # noqa: F401  (XLA flags before jax)
 
-import argparse  # noqa: E402
 import datetime  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
@@ -19,7 +18,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments import render_check as rc  # noqa: E402
+from experiments import render_check as rc, validate  # noqa: E402
 from mjx_envs import render as R  # noqa: E402
 
 
@@ -52,16 +51,26 @@ def make_batch(model, tables, n: int, seed: int = 0):
     return params, xs
 
 
+GPU_NUM_ENVS, CPU_NUM_ENVS = [64, 1024, 4096], [8, 64]
+
+
+def _parser():
+    ap = validate.Parser(prog="python -m experiments.bench render", description=__doc__)
+    ap.add_argument("--num_envs", type=int, nargs="+", default=None,
+                    help="batch sizes timed, space-separated " + validate.backend_default(GPU_NUM_ENVS, CPU_NUM_ENVS))
+    ap.add_argument("--task", default="test", help="a peg/hole task, or test (a small scene)")
+    ap.add_argument("--size", type=int, default=96, help="image side in pixels")
+    validate.bool_flag(ap, "shadows", help="cast shadows")
+    ap.add_argument("--chunk", type=int, default=None, help="render in lax.map batches of this many envs "
+                    "[default: none, one vmap]")
+    ap.add_argument("--reps", type=int, default=5, help="timed calls (median)")
+    validate.bool_flag(ap, "quick", help="CPU smoke: N=8,64, 2 reps")
+    return ap
+
+
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--num_envs", type=int, nargs="+", default=[64, 1024, 4096])
-    ap.add_argument("--task", default="test")
-    ap.add_argument("--size", type=int, default=96)
-    ap.add_argument("--shadows", action="store_true")
-    ap.add_argument("--chunk", type=int, default=None)
-    ap.add_argument("--reps", type=int, default=5)
-    ap.add_argument("--quick", action="store_true", help="CPU smoke: N=8,64, 2 reps")
-    args = ap.parse_args(argv)
+    args = _parser().parse_args(argv)
+    args.num_envs = validate.by_backend(args.num_envs, GPU_NUM_ENVS, CPU_NUM_ENVS, "num_envs")
     if args.quick:
         args.num_envs, args.reps = [8, 64], 2
     model, cam = rc.load_task(args.task)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import mjx_envs  # noqa: F401  (XLA flags before jax)
 
-import argparse
 import dataclasses
 import time
 
@@ -35,28 +34,32 @@ def _time(fn, *args, repeats: int):
     return (time.perf_counter() - t0) / repeats
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m experiments.bench train", description=__doc__.split("\n")[0])
-    p.add_argument("--preset", default="default", help="base config [default: default = the paper's]")
-    p.add_argument("--task", default="trapezoid")
-    p.add_argument("--method", default="s2p_drqv2")
-    p.add_argument("--num_envs", type=int, default=64)
-    p.add_argument("--num_seeds", type=int, default=1)
-    p.add_argument("--utd", type=int, default=None, help="[default: the preset's, 2 for the paper]")
-    p.add_argument("--batch_size", type=int, default=None)
-    p.add_argument("--image_size", type=int, default=None)
-    p.add_argument("--conv_impl", default=None, help="[default: the preset's]")
-    p.add_argument("--augment_at_gather", default=None, choices=("on", "off"), help="[default: the preset's]")
-    p.add_argument("--seed_updates", default=None, choices=("vmap", "map", "auto"), help="[default: the preset's]")
+def _parser():
+    p = validate.Parser(prog="python -m experiments.bench train", description=__doc__)
+    p.add_argument("--preset", default="default", help="base config (default = the paper's)")
+    p.add_argument("--task", default="trapezoid", help="peg/hole task")
+    p.add_argument("--method", default="s2p_drqv2", help="method")
+    p.add_argument("--num_envs", type=int, default=64, help="parallel envs per seed")
+    p.add_argument("--num_seeds", type=int, default=1, help="seeds in one program")
+    p.add_argument("--utd", type=int, default=None, help="updates per transition [default: the preset's, 2 for the paper]")
+    p.add_argument("--batch_size", type=int, default=None, help="replay batch per update [default: the preset's]")
+    p.add_argument("--image_size", type=int, default=None, help="image side in pixels [default: the preset's]")
+    p.add_argument("--conv_impl", default=None, help="encoder conv [default: the preset's]")
+    validate.bool_flag(p, "augment_at_gather", default=None,
+                       help="the random shift as a crop in the replay gather [default: the preset's]")
+    p.add_argument("--seed_updates", default=None, choices=("vmap", "map", "auto"),
+                   help="how several seeds' updates run [default: the preset's]")
     p.add_argument("--chunk_iters", type=int, default=10, help="vector steps per timed chunk")
-    p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--loop_only", action="store_true",
-                   help="time only init, compile and the full loop (no per-part compiles): for seed scaling")
-    args = p.parse_args(argv)
+    p.add_argument("--repeats", type=int, default=3, help="timed calls of each part")
+    validate.bool_flag(p, "loop_only",
+                       help="time only init, compile and the full loop (no per-part compiles): for seed scaling")
+    return p
+
+
+def main(argv=None):
+    args = _parser().parse_args(argv)
     validate.preset(args.preset, presets.PRESETS)
     values = presets.resolve(args.preset)
-    if args.augment_at_gather is not None:
-        args.augment_at_gather = args.augment_at_gather == "on"
     for k in ("task", "method", "num_envs", "num_seeds", "utd", "batch_size", "image_size",
               "conv_impl", "augment_at_gather", "seed_updates"):
         if getattr(args, k) is not None:

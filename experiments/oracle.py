@@ -1,6 +1,7 @@
 """Success rate of the scripted privileged policy.
 
-    python -m experiments.oracle --task=trapezoid --episodes=100 --num_envs=100
+    python -m experiments.oracle --tasks trapezoid x_shape --episodes=100 --num_envs=100
+    python -m experiments.oracle --tasks all
 """
 from __future__ import annotations
 
@@ -8,7 +9,6 @@ import mjx_envs  # noqa: F401  (sets XLA flags before jax)
 
 import time
 
-from mjx_envs import shapes
 from experiments import validate
 
 # mjx_envs.wrappers.SCHEME_NAMES, here so the flags are checked before MuJoCo and jax import
@@ -58,17 +58,19 @@ def evaluate(task: str, episodes: int, num_envs: int, scheme_name: str = "s2p", 
             "mean_length": float(lengths.mean()), "blowups": int(blowups.sum())}
 
 
-def main(argv=None):
-    import argparse
-    p = validate.Parser(prog="python -m experiments.oracle", description=__doc__,
-                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default="trapezoid", help=f"one of {', '.join(shapes.TASKS)}, or 'all'")
-    p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--num_envs", type=int, default=100)
+def _parser():
+    p = validate.Parser(prog="python -m experiments.oracle", description=__doc__)
+    validate.tasks_flag(p, ["trapezoid"], allow_all=True)
+    p.add_argument("--episodes", type=int, default=100, help="episodes per task")
+    p.add_argument("--num_envs", type=int, default=100, help="parallel envs (episodes run in rounds of this many)")
     p.add_argument("--scheme", default="s2p", help=f"one of {', '.join(SCHEME_NAMES)}")
-    p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
-    tasks = shapes.TASKS if args.task == "all" else (validate.task(args.task),)
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the resets")
+    return p
+
+
+def main(argv=None):
+    args = _parser().parse_args(argv)
+    tasks = validate.expand_tasks(args.tasks)
     validate.positive_int("episodes", args.episodes)
     validate.num_envs(args.num_envs)
     validate.choice("scheme", args.scheme, SCHEME_NAMES)

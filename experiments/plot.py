@@ -259,11 +259,10 @@ def main(argv=None):
     p = validate.Parser(prog="python -m experiments.plot", description=__doc__.split("\n")[0])
     p.add_argument("run_dirs", nargs="+", help="experiments.run directories")
     p.add_argument("--out", default="success_curves.png", help="output image [default: success_curves.png]")
-    p.add_argument("--title", default=None, help="figure title")
+    p.add_argument("--title", default=None, help="figure title [default: none]")
     p.add_argument("--metric", default="eval_success", choices=sorted(METRICS),
                    help="curve to draw [default: eval_success]")
-    p.add_argument("--table", action="store_true",
-                   help="print the curves' numbers as markdown tables instead of drawing them")
+    validate.bool_flag(p, "table", help="print the curves' numbers as markdown tables instead of drawing them")
     args = p.parse_args(argv)
     for d in args.run_dirs:
         if not os.path.isfile(os.path.join(d, "metrics.jsonl")):

@@ -27,7 +27,7 @@ from experiments.training import (CHUNK_KEYS, MAX_NONFINITE_CHUNKS, METHODS, PLA
                                   domain_randomization, dr_strength, load_config, nonfinite_streaks,
                                   precompile, resolve_seed_updates, total_chunks, write_gif)
 
-# flag -> (type, help); defaults come from the preset (printed in --help)
+# flag -> (type, help); defaults come from the preset (printed in --help); booleans are validate.bool_flag
 FLAGS: dict[str, tuple[Any, str]] = {
     "task": (str, f"peg/hole task; one of {', '.join(presets.TASKS)}"),
     "method": (str, f"one of {', '.join(METHODS)}"
@@ -41,15 +41,15 @@ FLAGS: dict[str, tuple[Any, str]] = {
     "force_penalty": (bool, "force-penalised reward; S2P uses (x, y, 0, r)+(z), DrQ-v2 the planned AR-1 "
                       "sequence, MAPLE (x, y, 0, r) or (z) at AR 1"),
     "terminal_on_success": (bool, "success ends the episode without bootstrap (discount 0); "
-                            "default: the paper's truncation, which bootstraps"),
+                            "off: the paper's truncation, which bootstraps"),
     "reach_orientation_scale": (float, "deviation option (docs/learning.md): k in 1/rad; the reaching "
                                 "reward is multiplied by 1 - tanh(k * orientation error); 0 = the paper"),
     "complete_dist_mm": (float, "eps_f: completion when the tip is within this distance of the hole's "
                          "bottom centre, in mm; 1.0 = the paper. Deviation option (docs/learning.md): a "
                          "peg at the bottom sits up to 1.7 mm off-centre (clearance 1.25 mm), so at 2 "
                          "every peg pushed to the bottom completes"),
-    "action_repeat": (int, "action repeat per primitive (default: 1 for S2P, 2 for DrQ-v2 and MAPLE, "
-                      "1 for both under the force penalty)"),
+    "action_repeat": (int, "action repeat per primitive [default: 1 for S2P, 2 for DrQ-v2 and MAPLE, "
+                      "1 for both under the force penalty]"),
     "eval_every": (int, "env frames between evaluations (also one at 0 and at the end)"),
     "eval_episodes": (int, "deterministic eval episodes per seed (parallel eval envs)"),
     "checkpoint_every": (int, "env frames between checkpoints (also at the end and on SIGINT/SIGTERM)"),
@@ -88,39 +88,33 @@ FLAGS: dict[str, tuple[Any, str]] = {
 DR_CURRICULUM_FLAGS = ("dr_start_frames", "dr_ramp_frames")
 
 
-def _bool(v: str) -> bool:
-    if v.lower() in ("1", "true", "yes", "on"):
-        return True
-    if v.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"{v!r} is not a boolean (true/false)")
-
-
 def _parser() -> argparse.ArgumentParser:
     gpu, smoke = presets.resolve("default"), presets.resolve("smoke")
     p = validate.Parser(
         prog="python -m experiments.run",
         description="Train S2P or a baseline on an MJX peg-in-hole task. Without --preset: the "
                     "paper's config ('default') on GPU, the 'smoke' config on CPU.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="presets: " + ", ".join(presets.PRESETS) + "\n"
                "'smoke' overrides: " + ", ".join(f"{k}={v}" for k, v in presets.PRESETS["smoke"].items()))
     p.add_argument("--preset", default=None,
-                   help=f"named config ({', '.join(presets.PRESETS)}); default: 'default' on GPU, 'smoke' on CPU")
+                   help=f"named config ({', '.join(presets.PRESETS)}) [default: default on GPU, smoke on CPU]")
     for name, (typ, text) in FLAGS.items():
         d = gpu.get(name, RunConfig.__dataclass_fields__[name].default)
         ds = smoke.get(name, d)
-        default = f"{d}" if d == ds else f"{d} (smoke: {ds})"
-        kw = dict(type=_bool, nargs="?", const=True) if typ is bool else dict(type=typ)
-        p.add_argument(f"--{name}", default=None, help=f"{text} [default: {default}]", **kw)
+        default = validate.spell(d) if d == ds else f"{validate.spell(d)} (smoke: {validate.spell(ds)})"
+        text = text if "[default:" in text else f"{text} [default: {default}]"
+        if typ is bool:
+            validate.bool_flag(p, name, default=None, help=text)
+        else:
+            p.add_argument(f"--{name}", type=typ, default=None, help=text)
     p.add_argument("--logdir", default=None,
                    help="run directory [default: runs/<preset>_<task>_<method>_s<seed>]")
-    p.add_argument("--resume", action="store_true",
-                   help="continue the run in --logdir from its newest checkpoint that restores (its "
-                        "config.json rules); one stopped before checkpoint 0 starts again, a finished one exits")
+    validate.bool_flag(p, "resume",
+                       help="continue the run in --logdir from its newest checkpoint that restores (its "
+                            "config.json rules); one stopped before checkpoint 0 starts again, a finished one exits")
     p.add_argument("--stop_after_chunks", type=int, default=None,
-                   help="checkpoint and stop after this many chunks of this invocation (tests)")
-    p.add_argument("--no_progress", action="store_true", help="no tqdm progress bar")
+                   help="checkpoint and stop after this many chunks of this invocation (tests) [default: none]")
+    validate.bool_flag(p, "progress", default=True, help="tqdm progress bar (--no_progress: none)")
     p.add_argument("--max_nonfinite_chunks", type=int, default=MAX_NONFINITE_CHUNKS,
                    help="stop (checkpointed, resumable) when a seed's losses were NaN/inf in every update "
                         f"of this many consecutive chunks; 0 = never [default: {MAX_NONFINITE_CHUNKS}]")
@@ -155,7 +149,7 @@ def resolve(argv) -> tuple[RunConfig, argparse.Namespace]:
         for k in DR_CURRICULUM_FLAGS:
             if k in explicit:
                 raise validate.UsageError(f"--{k}={explicit[k]!r} sets the randomisation curriculum; it needs "
-                                          f"--domain_randomization=true (now false)")
+                                          f"--domain_randomization (now false)")
     if not training.is_empty_run_dir(cfg.logdir):
         raise validate.UsageError(f"--logdir={cfg.logdir} exists and is not empty; pass --resume to continue "
                                   f"it or choose another --logdir")
@@ -192,7 +186,7 @@ def _progress_bar(cfg: RunConfig, disable: bool):
 def main(argv=None) -> str:
     """Run (or resume) training; returns the run directory."""
     cfg, args = resolve(sys.argv[1:] if argv is None else list(argv))
-    bar = _progress_bar(cfg, args.no_progress)
+    bar = _progress_bar(cfg, not args.progress)
     try:
         result = training.train(cfg, bar, resume=args.resume, stop_after_chunks=args.stop_after_chunks,
                                 max_nonfinite_chunks=args.max_nonfinite_chunks,

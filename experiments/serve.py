@@ -671,25 +671,25 @@ def _parser():
                         description="Serve a run's frozen deterministic policy over HTTP "
                                     "(GET /info, POST /act?stream=NAME); see docs/serving.md.")
     p.add_argument("run_dir", nargs="?", help="a run directory of experiments.run (config.json, checkpoints/)")
-    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on")
     p.add_argument("--port", type=int, default=8765, help="0 = a free port (printed)")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (chunks done) [default: latest]")
-    p.add_argument("--seed_index", type=int, default=0, help="which of the run's seeds [default: 0]")
+    p.add_argument("--seed_index", type=int, default=0, help="which of the run's seeds")
     p.add_argument("--max_batch", type=int, default=DEFAULT_MAX_BATCH, help="largest N of a batched request")
     p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT,
-                   help=f"seconds a connection may wait on its client [default: {DEFAULT_TIMEOUT:g}]")
+                   help="seconds a connection may wait on its client")
     p.add_argument("--max_connections", type=int, default=DEFAULT_MAX_CONNECTIONS,
-                   help=f"concurrent connections (handler threads) [default: {DEFAULT_MAX_CONNECTIONS}]")
+                   help="concurrent connections (handler threads)")
     p.add_argument("--bench", type=int, default=0, metavar="N",
-                   help="time N batch-1 requests per stream against the started server, print, exit")
+                   help="time N batch-1 requests per stream against the started server, print, exit; 0 = serve")
     p.add_argument("--bench_batch", type=int, default=1, help="frame stacks per --bench request")
-    p.add_argument("--untrained", action="store_true",
-                   help="no RUN_DIR: a freshly initialised policy of --preset (client plumbing, latency)")
-    p.add_argument("--preset", default="default", help="with --untrained: the config [default: default]")
-    p.add_argument("--method", default="s2p_drqv2", help="with --untrained")
-    p.add_argument("--task", default="square", help="with --untrained")
-    p.add_argument("--force_penalty", action="store_true", help="with --untrained: the force scheme")
-    p.add_argument("--verbose", action="store_true", help="log every request")
+    validate.bool_flag(p, "untrained",
+                       help="no RUN_DIR: a freshly initialised policy of --preset (client plumbing, latency)")
+    p.add_argument("--preset", default="default", help="with --untrained: the config")
+    p.add_argument("--method", default="s2p_drqv2", help="with --untrained: the method")
+    p.add_argument("--task", default="square", help="with --untrained: the task")
+    validate.bool_flag(p, "force_penalty", help="with --untrained: the force scheme")
+    validate.bool_flag(p, "verbose", help="log every request")
     return p
 
 

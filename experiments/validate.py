@@ -37,12 +37,12 @@ def task(name: str) -> str:
     return name
 
 
-def _show(value) -> str:
+def spell(value) -> str:
     """A default as the command line spells it: true/false, lists space-separated."""
     if isinstance(value, bool):
         return str(value).lower()
     if isinstance(value, (list, tuple)):
-        return " ".join(_show(v) for v in value)
+        return " ".join(spell(v) for v in value)
     return str(value)
 
 
@@ -60,7 +60,7 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
         if ("[default:" in text or not action.option_strings or action.required
                 or action.default is None or action.default is argparse.SUPPRESS):
             return text
-        return f"{text} [default: {_show(action.default).replace('%', '%%')}]".lstrip()
+        return f"{text} [default: {spell(action.default).replace('%', '%%')}]".lstrip()
 
 
 class Parser(argparse.ArgumentParser):
@@ -146,21 +146,32 @@ def bool_flag(parser: Parser, name: str, default: bool | None = False, help: str
         raise TypeError("bool_flag needs a validate.Parser (it spells --NAME=true|false)")
     action = parser.add_argument(f"--{name}", f"--no_{name}", dest=name, action=_BoolFlag,
                                  default=default, sweep=sweep, help=help)
+    if not parser._bool_flags:
+        parser.epilog = BOOL_NOTE + (f"\n{parser.epilog}" if parser.epilog else "")
     parser._bool_flags[action.positive] = parser._bool_flags[action.negative] = action
 
 
-def by_backend(value, gpu, cpu):
+BOOL_NOTE = "booleans: --x or --no_x; --x=true or --x=false (the form of older commands) also parse"
+
+
+def by_backend(value, gpu, cpu, flag: str | None = None):
     """`value` if it was given (not None), else the GPU-sized or the CPU-sized default
-    for jax's default backend (jax starts here: call it after parsing)."""
+    for jax's default backend (jax starts here: call it after parsing). With `flag`,
+    taking the CPU-sized one says so on stderr."""
     if value is not None:
         return value
     import jax
-    return cpu if jax.default_backend() == "cpu" else gpu
+    if jax.default_backend() != "cpu":
+        return gpu
+    if flag:
+        print(f"note: --{flag}={spell(cpu)}, the CPU-sized default (on GPU: {spell(gpu)}); "
+              f"pass --{flag} to choose", file=sys.stderr)
+    return cpu
 
 
 def backend_default(gpu, cpu) -> str:
     """The help text of a `by_backend` default."""
-    return f"[default: {_show(gpu)} on GPU, {_show(cpu)} on CPU]"
+    return f"[default: {spell(gpu)} on GPU, {spell(cpu)} on CPU]"
 
 
 def tasks_flag(parser: Parser, default, allow_all: bool = False, help: str = "") -> None:
