@@ -21,14 +21,14 @@ from __future__ import annotations
 
 import mjx_envs  # noqa: F401  (XLA flags before jax)
 
-import argparse
 import datetime
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_envs import env as env_lib, shapes
+from experiments import validate
+from mjx_envs import env as env_lib
 
 
 # (name, a_z held while xy is commanded back to the centre)
@@ -74,15 +74,21 @@ def probe(task: str, offsets_mm, yaw_deg: float, push_steps: int, recentre_steps
     return {name: (after_push, rec) for (name, _), rec in zip(RECENTRE_MODES, after_recentre)}
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--tasks", nargs="+", default=["trapezoid", "x_shape"], choices=shapes.TASKS)
-    p.add_argument("--offsets_mm", type=float, nargs="+", default=[0.0, 0.5, 0.9, 1.1, 1.5, 2.5, 4.0])
-    p.add_argument("--yaw_deg", type=float, default=0.5)
-    p.add_argument("--push_steps", type=int, default=25)
-    p.add_argument("--recentre_steps", type=int, default=25)
+def _parser():
+    p = validate.Parser(prog="python -m experiments.insertion_probe", description=__doc__)
+    validate.tasks_flag(p, ["trapezoid", "x_shape"])
+    p.add_argument("--offsets_mm", type=float, nargs="+", default=[0.0, 0.5, 0.9, 1.1, 1.5, 2.5, 4.0],
+                   help="start offset radii from the hole's centre in mm, space-separated")
+    p.add_argument("--yaw_deg", type=float, default=0.5, help="start yaw error in degrees")
+    p.add_argument("--push_steps", type=int, default=25, help="env steps of a_z = -1")
+    p.add_argument("--recentre_steps", type=int, default=25, help="env steps of the xy recentring")
     p.add_argument("--directions", type=int, default=1,
                    help="start offsets along this many directions (1: +x only)")
+    return p
+
+
+def main(argv=None):
+    p = _parser()
     args = p.parse_args(argv)
     if args.directions < 1 or min(args.push_steps, args.recentre_steps) < 1:
         p.error(f"--directions={args.directions}, --push_steps={args.push_steps} and "

@@ -60,7 +60,7 @@ def evaluate(task: str, episodes: int, num_envs: int, scheme_name: str = "s2p", 
 
 def _parser():
     p = validate.Parser(prog="python -m experiments.oracle", description=__doc__)
-    validate.tasks_flag(p, ["trapezoid"], allow_all=True)
+    validate.tasks_flag(p, ["trapezoid"], extra=("all",))
     p.add_argument("--episodes", type=int, default=100, help="episodes per task")
     p.add_argument("--num_envs", type=int, default=100, help="parallel envs (episodes run in rounds of this many)")
     p.add_argument("--scheme", default="s2p", help=f"one of {', '.join(SCHEME_NAMES)}")

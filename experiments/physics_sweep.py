@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import mjx_envs  # noqa: F401  (XLA flags before jax)
 
-import argparse
 import datetime
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import bench_env
+from experiments import bench_env, validate
 from mjx_envs import env as env_lib, scripted, wrappers
 
 SETTINGS = (  # (timestep, substeps, iterations, ls_iterations)
@@ -53,13 +52,28 @@ def scripted_stats(task, episodes, timestep, substeps, iters, ls_iters, seed=0):
     return float(np.mean(s)), float(np.mean(n)), float(np.max(pen)), int(np.sum(blow))
 
 
+GPU_EPISODES, CPU_EPISODES = 128, 16
+GPU_NUM_ENVS, CPU_NUM_ENVS = 4096, 64
+
+
+def _parser():
+    p = validate.Parser(prog="python -m experiments.physics_sweep", description=__doc__)
+    validate.tasks_flag(p, ["x_shape", "rj45"])
+    p.add_argument("--episodes", type=int, default=None,
+                   help="scripted episodes per task and setting " + validate.backend_default(GPU_EPISODES, CPU_EPISODES))
+    p.add_argument("--num_envs", type=int, default=None,
+                   help="envs of the speed measurement " + validate.backend_default(GPU_NUM_ENVS, CPU_NUM_ENVS))
+    p.add_argument("--settings", type=int, nargs="*", default=None, choices=range(len(SETTINGS)), metavar="I",
+                   help="indices into SETTINGS (timestep, substeps, iterations, ls_iterations): "
+                        + ", ".join(f"{i}: {s}" for i, s in enumerate(SETTINGS)) + " [default: all]")
+    return p
+
+
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--tasks", nargs="+", default=["x_shape", "rj45"])
-    p.add_argument("--episodes", type=int, default=128)
-    p.add_argument("--num_envs", type=int, default=4096)
-    p.add_argument("--settings", type=int, nargs="*", default=None, help="indices into SETTINGS")
-    args = p.parse_args(argv)
+    args = _parser().parse_args(argv)
+    args.episodes = validate.positive_int("episodes", validate.by_backend(args.episodes, GPU_EPISODES, CPU_EPISODES,
+                                                                          "episodes"))
+    args.num_envs = validate.num_envs(validate.by_backend(args.num_envs, GPU_NUM_ENVS, CPU_NUM_ENVS, "num_envs"))
     print(f"# physics sweep {datetime.date.today()} device={jax.devices()[0].device_kind}")
     print(f"{'dt':>6} {'sub':>4} {'iters':>6} {'task':>8} {'success':>8} {'len':>6} {'max pen mm':>10} "
           f"{'blowups':>8} {'ctrl steps/s':>13}")

@@ -10,7 +10,6 @@ device machine, which has no profiler UI.
 """
 from __future__ import annotations
 
-import argparse
 import collections
 import glob
 import gzip
@@ -69,12 +68,18 @@ def summarise(trace_dir: str, top: int = 30, group: bool = True) -> list[str]:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="profile_trace", description=__doc__.splitlines()[0])
-    p.add_argument("trace_dir")
-    p.add_argument("--top", type=int, default=30)
-    p.add_argument("--no_group", action="store_true", help="one row per exact event name")
-    a = p.parse_args(argv)
-    print("\n".join(summarise(a.trace_dir, a.top, not a.no_group)))
+    a = _parser().parse_args(argv)
+    print("\n".join(summarise(a.trace_dir, a.top, a.group)))
+
+
+def _parser():
+    from experiments import validate
+    p = validate.Parser(prog="python -m experiments.profile_trace", description=__doc__.splitlines()[0])
+    p.add_argument("trace_dir", help="a jax.profiler trace directory")
+    p.add_argument("--top", type=int, default=30, help="events listed per program")
+    validate.bool_flag(p, "group", default=True,
+                       help="group event names (--no_group: one row per exact event name)")
+    return p
 
 
 if __name__ == "__main__":

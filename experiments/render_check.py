@@ -13,13 +13,13 @@ from mjx_envs import _xla_flags; _xla_flags.set_mujoco_gl_default()  # noqa: E40
 
 import mjx_envs  # noqa: E402,F401  (XLA flags before jax)
 
-import argparse  # noqa: E402
 import pathlib  # noqa: E402
 
 import jax  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from experiments import validate  # noqa: E402
 from mjx_envs import render as R  # noqa: E402
 
 # Small scene: table plane, a fixture of 4 boxes around a 30 mm square hole on
@@ -180,25 +180,29 @@ def _diff_image(seg_a, seg_b):
     return img
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--task", default="test")
-    ap.add_argument("--out", default="/tmp/render_check")
-    ap.add_argument("--num_states", type=int, default=20)
-    ap.add_argument("--size", type=int, default=96)
-    ap.add_argument("--shadows", choices=["model", "on", "off"], default="model",
-                    help="model: follow the first light's castshadow, like MuJoCo")
-    ap.add_argument("--seed", type=int, default=0)
+def _parser():
+    ap = validate.Parser(prog="python -m experiments.render_check", description=__doc__.splitlines()[0])
+    validate.tasks_flag(ap, ["test"], help="peg/hole tasks, space-separated, or test (a small scene)",
+                        extra=("test",))
+    ap.add_argument("--out", default="/tmp/render_check", help="directory of the comparison PNGs")
+    ap.add_argument("--num_states", type=int, default=20, help="states compared per task")
+    ap.add_argument("--size", type=int, default=96, help="image side in pixels")
+    validate.bool_flag(ap, "shadows", default=None,
+                       help="cast shadows or not [default: follow the first light's castshadow, like MuJoCo]")
+    ap.add_argument("--seed", type=int, default=0, help="PRNG seed of the states")
     ap.add_argument("--states", choices=["env", "perturb"], default="env",
                     help="env: PegInHole.reset states (falls back to perturb)")
-    ap.add_argument("--overview", action="store_true",
-                    help="render from a fixed camera above the hole instead of wrist_cam")
-    args = ap.parse_args(argv)
+    validate.bool_flag(ap, "overview", help="render from a fixed camera above the hole instead of wrist_cam")
+    return ap
+
+
+def main(argv=None):
+    args = _parser().parse_args(argv)
     from PIL import Image
 
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tasks = args.task.split(",")
+    tasks = args.tasks
     rows = []
     for task in tasks:
         model, cam = load_task(task, args.overview)
@@ -213,7 +217,7 @@ def main(argv=None):
         print(f"# {task}: {len(datas)} states from {source}, camera {cam}", flush=True)
         H = W = args.size
         ours, our_seg = our_frames(model, datas, cam, H, W,
-                                    {"model": None, "on": True, "off": False}[args.shadows])
+                                    args.shadows)
         theirs, their_seg = mujoco_frames(model, datas, cam, H, W)
         agree = [agreement(a, b) for a, b in zip(our_seg, their_seg)]
         mad = float(np.mean(np.abs(ours.astype(float) - theirs.astype(float))))

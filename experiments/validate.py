@@ -174,28 +174,25 @@ def backend_default(gpu, cpu) -> str:
     return f"[default: {spell(gpu)} on GPU, {spell(cpu)} on CPU]"
 
 
-def tasks_flag(parser: Parser, default, allow_all: bool = False, help: str = "") -> None:
+def tasks_flag(parser: Parser, default, extra=(), help: str = "") -> None:
     """`--tasks A B ...` where several tasks are allowed (`--task` is for exactly one).
 
-    `--task=A[,B..]`, the spelling of older commands of these CLIs, still parses
-    (hidden from --help) into the same list. Names are checked at parse time.
+    `extra`: names allowed besides the tasks ('all', 'test'). `--task=A[,B..]`, the
+    spelling of older commands of these CLIs, still parses (hidden from --help)
+    into the same list. Names are checked at parse time.
     """
-    allowed = list(shapes.TASKS) + (["all"] if allow_all else [])
-    text = help or f"peg/hole tasks, space-separated; of {', '.join(allowed)}"
-    parser.add_argument("--tasks", nargs="+", default=list(default), type=_task_or_all(allow_all),
+    text = help or f"peg/hole tasks, space-separated; of {', '.join(list(shapes.TASKS) + list(extra))}"
+    parser.add_argument("--tasks", nargs="+", default=list(default), type=_task_or(extra),
                         metavar="TASK", help=text)
-    parser.add_argument("--task", dest="tasks", type=_comma_tasks(allow_all), help=argparse.SUPPRESS)
+    one = _task_or(extra)
+    parser.add_argument("--task", dest="tasks", type=lambda text: [one(t) for t in text.split(",")],
+                        help=argparse.SUPPRESS)
 
 
-def _task_or_all(allow_all: bool):
+def _task_or(extra):
     def check(name: str) -> str:
-        return name if allow_all and name == "all" else task(name)
+        return name if name in extra else task(name)
     return check
-
-
-def _comma_tasks(allow_all: bool):
-    one = _task_or_all(allow_all)
-    return lambda text: [one(t) for t in text.split(",")]
 
 
 def expand_tasks(names) -> list[str]:

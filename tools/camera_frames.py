@@ -10,7 +10,6 @@ Evidence for docs/learning.md: what the policy can see near the hole.
 """
 from __future__ import annotations
 
-import argparse
 import sys
 
 sys.path.insert(0, ".")
@@ -20,19 +19,24 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from PIL import Image  # noqa: E402
 
+from experiments import validate  # noqa: E402
 from mjx_envs import env as env_lib, scene  # noqa: E402
 
 HEIGHTS = (0.05, 0.02, 0.003)
 YAWS = (0.0, 0.05, 0.3)
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--task", default="trapezoid")
+def _parser():
+    p = validate.Parser(prog="python tools/camera_frames.py", description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="trapezoid", type=validate.task, help="peg/hole task")
     p.add_argument("--camera_mount", default=scene.DEFAULT_CAMERA_MOUNT,
                    help=f"one of {', '.join(scene.CAMERA_MOUNTS)}")
-    p.add_argument("--out", default="docs/images/camera_height_yaw.png")
-    a = p.parse_args(argv)
+    p.add_argument("--out", default="docs/images/camera_height_yaw.png", help="PNG written")
+    return p
+
+
+def main(argv=None):
+    a = _parser().parse_args(argv)
     env = env_lib.PegInHole(env_lib.EnvConfig(task=a.task, observation="pixels", image_size=96,
                                               camera_mount=a.camera_mount))
     offsets = jnp.array([[0.0, 0.0, h] for _ in YAWS for h in HEIGHTS])

@@ -1,6 +1,6 @@
 """Rim pixels: how much of the hole's rim and mouth the wrist camera sees beside the peg.
 
-    python tools/camera_rim.py [--task trapezoid] [--mounts bracket_v1,bracket_v2]
+    python tools/camera_rim.py [--tasks trapezoid x_shape] [--mounts bracket_v1,bracket_v2]
                                [--heights_mm 40,20,5,0] [--yaws 0,...] [--per_yaw]
 
 The peg is placed upright over the hole's centre (kinematic IK, C MuJoCo) with
@@ -23,7 +23,6 @@ top face against the dark opening.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
@@ -34,6 +33,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import shapely  # noqa: E402
 
+from experiments import validate  # noqa: E402
 from mjx_envs import env as env_lib, render, scene  # noqa: E402
 
 HEIGHTS_MM = (40.0, 20.0, 5.0, 0.0)
@@ -160,20 +160,23 @@ def _floats(text):
     return tuple(float(v) for v in text.split(","))
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--task", default="trapezoid")
-    p.add_argument("--mounts", default=",".join(scene.CAMERA_MOUNTS))
-    p.add_argument("--heights_mm", type=_floats, default=HEIGHTS_MM)
-    p.add_argument("--yaws", type=_floats, default=YAWS)
-    p.add_argument("--per_yaw", action="store_true", help="one row per yaw, not min / mean over yaws")
+def _parser():
+    p = validate.Parser(prog="python tools/camera_rim.py", description=__doc__.splitlines()[0])
+    validate.tasks_flag(p, ["trapezoid"])
+    p.add_argument("--mounts", default=",".join(scene.CAMERA_MOUNTS), help="comma list of camera mounts")
+    p.add_argument("--heights_mm", type=_floats, default=HEIGHTS_MM, help=f"comma list of tip heights in mm [default: {','.join(map(str, HEIGHTS_MM))}]")
+    p.add_argument("--yaws", type=_floats, default=YAWS, help=f"comma list of yaws in rad [default: {','.join(map(str, YAWS))}]")
+    validate.bool_flag(p, "per_yaw", help="one row per yaw, not min / mean over yaws")
     p.add_argument("--out", default="", help="PNG: per mount (rows), the frames at the yaw nearest 0 "
-                   "over the heights, each beside its rim (magenta) and mouth (green) pixels; first task")
+                   "over the heights, each beside its rim (magenta) and mouth (green) pixels; first task "
+                   "[default: none]")
+    return p
+
+
+def main(argv=None):
+    p = _parser()
     a = p.parse_args(argv)
-    tasks = a.task.split(",")
-    for task in tasks:
-        if task not in env_lib.shapes.TASKS:
-            p.error(f"--task={task!r}; allowed: {', '.join(env_lib.shapes.TASKS)}")
+    tasks = a.tasks
     mounts = a.mounts.split(",")
     for mount in mounts:
         if mount not in scene.CAMERA_MOUNTS:

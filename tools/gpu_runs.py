@@ -23,7 +23,6 @@ uncommitted changes shows as a mismatch.
 """
 from __future__ import annotations
 
-import argparse
 import datetime
 import hashlib
 import json
@@ -35,7 +34,7 @@ import tarfile
 import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-from experiments import compile_cache  # noqa: E402  (no jax import)
+from experiments import compile_cache, validate  # noqa: E402  (no jax import)
 
 
 def _device() -> str:
@@ -254,21 +253,21 @@ def main(argv=None):
             sys.exit("usage: gpu_runs.py --snapshot ROOT OUT TAG")
         snapshot(*argv[1:])
         return
-    p = argparse.ArgumentParser(prog="gpu_runs", description=__doc__.splitlines()[0])
-    p.add_argument("--out", required=True)
-    p.add_argument("--tag", required=True)
-    p.add_argument("--commit", default="unknown")
-    p.add_argument("--root", default="/tmp/runs")
+    p = validate.Parser(prog="python tools/gpu_runs.py", description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True, help="directory of the packed results (required)")
+    p.add_argument("--tag", required=True, help="name of the pack (required)")
+    p.add_argument("--commit", default="unknown", help="commit recorded in launch.json")
+    p.add_argument("--root", default="/tmp/runs", help="directory of the run directories")
     p.add_argument("--timeout", type=float, default=480.0, help="seconds before runs are sent SIGTERM")
     p.add_argument("--grace", type=float, default=40.0,
                    help="seconds a run gets after SIGTERM (to finish its chunk and checkpoint) "
                         "before SIGKILL; keep timeout + grace + ~20 s of packing under the call limit")
-    p.add_argument("--resume", action="store_true",
-                   help="continue runs whose run directory exists (a call cut off earlier)")
+    validate.bool_flag(p, "resume",
+                       help="continue runs whose run directory exists (a call cut off earlier)")
     p.add_argument("--until_frames", type=int, default=None,
                    help="breadth first: stop each run (checkpointed, resumable) at the first chunk that "
-                        "reaches this many frames; runs already there are not started")
-    p.add_argument("runs", nargs="+")
+                        "reaches this many frames; runs already there are not started [default: the runs' budget]")
+    p.add_argument("runs", nargs="+", help="experiments.run flags of each run, one string per run")
     a = p.parse_args(argv)
     date = datetime.date.today().isoformat()
     cache = compile_cache.cache_dir()

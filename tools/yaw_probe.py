@@ -14,7 +14,6 @@ still succeed, and that turning the yaw is what the rest needs.
 """
 from __future__ import annotations
 
-import argparse
 
 import mjx_envs  # noqa: F401  (XLA CPU flag before jax)
 
@@ -22,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments import validate
 from mjx_envs.env import EnvConfig, PegInHole
 
 YAW_RULES = ("none", "noise", "fix")
@@ -56,11 +56,15 @@ def probe(env: PegInHole, yaw_rule: str, episodes: int, seed: int = 0):
     return jax.jit(jax.vmap(episode))(jax.random.split(jax.random.PRNGKey(seed), episodes))
 
 
+def _parser():
+    p = validate.Parser(prog="python tools/yaw_probe.py", description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="trapezoid", type=validate.task, help="peg/hole task")
+    p.add_argument("--episodes", type=int, default=32, help="episodes per yaw rule")
+    return p
+
+
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python tools/yaw_probe.py", description=__doc__.splitlines()[0])
-    p.add_argument("--task", default="trapezoid")
-    p.add_argument("--episodes", type=int, default=32)
-    a = p.parse_args(argv)
+    a = _parser().parse_args(argv)
     env = PegInHole(EnvConfig(task=a.task, observation="state"))
     print(f"task {a.task}, {a.episodes} episodes of {env.config.max_episode_steps} env steps, seed 0")
     for rule in YAW_RULES:
