@@ -284,7 +284,8 @@ def _tiny():
     (["--domain_randomization=true", "--dr_ramp_frames=-1"], "--dr_ramp_frames=-1 must be a non-negative integer"),
     (["--domain_randomization=true", "--dr_start_frames=-5"], "--dr_start_frames=-5 must be a non-negative integer"),
     (["--dr_start_frames=100"], "--dr_start_frames=100 sets the randomisation curriculum; it needs "
-                                "--domain_randomization=true"),
+                                "--domain_randomization (now false)"),
+    (["--no_domain_randomization", "--dr_ramp_frames=5"], "it needs --domain_randomization (now false)"),
 ])
 def test_bad_dr_flags_one_line(flags, message, tmp_path):
     from experiments import run, validate
@@ -298,7 +299,7 @@ def test_bad_dr_bool_is_a_one_line_error(tmp_path):
     with pytest.raises(validate.UsageError) as e:
         run.resolve(_tiny() + ["--domain_randomization=maybe", f"--logdir={tmp_path}/x"])
     msg = str(e.value.code)
-    assert "--domain_randomization: 'maybe' is not a boolean (true/false)" in msg and "\n" not in msg
+    assert "--domain_randomization='maybe' is not a boolean; allowed: true, false" in msg and "\n" not in msg
 
 
 def test_dr_flags_resolve_presets_and_resume_config(tmp_path):

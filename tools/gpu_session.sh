@@ -71,7 +71,7 @@ for s in $sections; do
     oracle)
       echo "== oracle (scripted policy, s2p scheme, 100 episodes per task)"
       for t in square rectangle horizontal vertical triangle trapezoid rhombus x_shape v_shape rj45; do
-        XLA_PYTHON_CLIENT_PREALLOCATE=false python -m experiments.oracle --task=$t --episodes=100 \
+        XLA_PYTHON_CLIENT_PREALLOCATE=false python -m experiments.oracle --tasks $t --episodes=100 \
           --num_envs=100 > "$out/oracle_$t.txt" 2>&1 &
       done
       wait
@@ -86,7 +86,7 @@ for s in $sections; do
         --timeout $((520 - SECONDS)) -- "--task=trapezoid --method=s2p_drqv2 --eval_every=5000" ;;
     variants)  # issue 4: S2P f32/bf16 and DrQ-v2 f32, shift on the batch vs at the gather; each in what is left of VARIANTS_END s
       echo "== learner variants"; timeout $((${VARIANTS_END:-575} - SECONDS)) python -m experiments.bench learner \
-        --agents s2p,drqv2 --conv_dtype float32,bfloat16 --augment_at_gather off,on --no_flops 2>&1 | grep -v warp ;;
+        --agents s2p,drqv2 --conv_dtype float32,bfloat16 --augment_at_gather=false,true --no_flops 2>&1 | grep -v warp ;;
     control)  # the paper-reward trapezoid run at this commit (docs/learning.md), cut at the call limit
       echo "== paper-reward control"; python tools/gpu_runs.py --out "$out" --tag control --commit "${COMMIT:-unknown}" \
         --root "$PWD/runs/device" --timeout $((520 - SECONDS)) -- "--task=trapezoid --method=s2p_drqv2 --eval_every=5000" ;;
