@@ -193,12 +193,12 @@ def test_learner_bench_vmaps_seeds_with_their_own_state(capsys, tmp_path):
     assert all(r["finite"] and r["ms"] > 0 for r in rows)
     assert "seeds" in capsys.readouterr().out
     assert json.loads(out.read_text()) == json.loads(json.dumps(rows))
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as e:                 # validate.UsageError: one line, in the exit
         bench_learner.main(["--agents", "drqv2", "--quick", "--seed_updates", "pmap"])
-    assert "'pmap'" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
+    assert "'pmap'" in str(e.value.code) and "\n" not in str(e.value.code)
+    with pytest.raises(SystemExit) as e:
         bench_learner.main(["--agents", "ppo", "--quick"])
-    assert "'ppo'" in capsys.readouterr().err
+    assert "'ppo'" in str(e.value.code)
 
 
 def test_learner_bench_times_s2p_sac():
