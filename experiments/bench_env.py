@@ -52,8 +52,8 @@ GPU_NUM_ENVS, CPU_NUM_ENVS = [64, 1024, 4096], [16, 64]
 
 def _parser():
     p = validate.Parser(prog="python -m experiments.bench env", description=__doc__)
-    p.add_argument("--num_envs", type=int, nargs="+", default=None,
-                   help="batch sizes timed, space-separated " + validate.backend_default(GPU_NUM_ENVS, CPU_NUM_ENVS))
+    validate.backend_sized(p, "num_envs", GPU_NUM_ENVS, CPU_NUM_ENVS, "batch sizes timed, space-separated",
+                           type=int, nargs="+")
     p.add_argument("--task", default="trapezoid", help="peg/hole task")
     p.add_argument("--steps", type=int, default=20, help="control steps per timed rollout")
     p.add_argument("--substeps", type=int, default=env_lib.EnvConfig.substeps, help="physics steps per control step")

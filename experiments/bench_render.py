@@ -56,8 +56,8 @@ GPU_NUM_ENVS, CPU_NUM_ENVS = [64, 1024, 4096], [8, 64]
 
 def _parser():
     ap = validate.Parser(prog="python -m experiments.bench render", description=__doc__)
-    ap.add_argument("--num_envs", type=int, nargs="+", default=None,
-                    help="batch sizes timed, space-separated " + validate.backend_default(GPU_NUM_ENVS, CPU_NUM_ENVS))
+    validate.backend_sized(ap, "num_envs", GPU_NUM_ENVS, CPU_NUM_ENVS, "batch sizes timed, space-separated",
+                           type=int, nargs="+")
     ap.add_argument("--task", default="test", help="a peg/hole task, or test (a small scene)")
     ap.add_argument("--size", type=int, default=96, help="image side in pixels")
     validate.bool_flag(ap, "shadows", help="cast shadows")

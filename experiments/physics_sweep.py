@@ -59,10 +59,9 @@ GPU_NUM_ENVS, CPU_NUM_ENVS = 4096, 64
 def _parser():
     p = validate.Parser(prog="python -m experiments.physics_sweep", description=__doc__)
     validate.tasks_flag(p, ["x_shape", "rj45"])
-    p.add_argument("--episodes", type=int, default=None,
-                   help="scripted episodes per task and setting " + validate.backend_default(GPU_EPISODES, CPU_EPISODES))
-    p.add_argument("--num_envs", type=int, default=None,
-                   help="envs of the speed measurement " + validate.backend_default(GPU_NUM_ENVS, CPU_NUM_ENVS))
+    validate.backend_sized(p, "episodes", GPU_EPISODES, CPU_EPISODES, "scripted episodes per task and setting",
+                           type=int)
+    validate.backend_sized(p, "num_envs", GPU_NUM_ENVS, CPU_NUM_ENVS, "envs of the speed measurement", type=int)
     p.add_argument("--settings", type=int, nargs="*", default=None, choices=range(len(SETTINGS)), metavar="I",
                    help="indices into SETTINGS (timestep, substeps, iterations, ls_iterations): "
                         + ", ".join(f"{i}: {s}" for i, s in enumerate(SETTINGS)) + " [default: all]")

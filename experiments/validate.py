@@ -174,6 +174,12 @@ def backend_default(gpu, cpu) -> str:
     return f"[default: {spell(gpu)} on GPU, {spell(cpu)} on CPU]"
 
 
+def backend_sized(parser: Parser, name: str, gpu, cpu, help: str, **kwargs) -> None:
+    """An option whose default is GPU- or CPU-sized: parses to None when not given,
+    for `by_backend(value, gpu, cpu, name)` after parsing; --help shows both."""
+    parser.add_argument(f"--{name}", default=None, help=f"{help} {backend_default(gpu, cpu)}", **kwargs)
+
+
 def tasks_flag(parser: Parser, default, extra=(), help: str = "") -> None:
     """`--tasks A B ...` where several tasks are allowed (`--task` is for exactly one).
 
