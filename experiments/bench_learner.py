@@ -69,7 +69,8 @@ def count_flops(spec, state, rb, agent_mod=common) -> float:
     return f_upd + f_smp
 
 
-def _spec(agent: str, res: int, cfg: common.DrQV2Config):
+def agent_spec(agent: str, res: int, cfg: common.DrQV2Config):
+    """The spec of an --agents name on res x res frames, its unconstrained scheme's dims."""
     obs = (3, res, res, 3)
     if agent not in AGENTS:
         raise ValueError(f"--agents {agent!r}: use one of {', '.join(AGENTS)}")
@@ -109,7 +110,7 @@ def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, preci
                               conv_impl=conv_impl)
     if augment_at_gather is not None:
         cfg = dataclasses.replace(cfg, augment_at_gather=augment_at_gather)
-    spec = _spec(agent, res, cfg)
+    spec = agent_spec(agent, res, cfg)
     agent_mod = AGENTS[agent]
     state = agent_mod.init(jax.random.key(0), spec)
     rb = _replay(spec)

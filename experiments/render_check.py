@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 
-from mjx_envs import _xla_flags; _xla_flags.set_mujoco_gl_default()  # noqa: E402,E702
+from mjx_envs import xla_flags; xla_flags.set_mujoco_gl_default()  # noqa: E402,E702
 
 import mjx_envs  # noqa: E402,F401  (XLA flags before jax)
 

@@ -1,9 +1,9 @@
 """Peg-in-hole environments on MJX: scene, OSC, renderer, env, wrappers.
 
-Importing this package sets the XLA CPU flag MJX needs (see `_xla_flags`);
+Importing this package sets the XLA CPU flag MJX needs (see `xla_flags`);
 jax and MuJoCo load only when an env is made (`load`).
 """
-from mjx_envs import _xla_flags  # noqa: F401  (must run before jax is imported)
+from mjx_envs import xla_flags  # noqa: F401  (must run before jax is imported)
 
 
 def load(task: str, **overrides):

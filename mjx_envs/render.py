@@ -425,7 +425,9 @@ def _any_hit(tables, poly, quad, o, d, eps):
     return blocked
 
 
-def _camera(tables: RenderTables, params: RenderParams, data: Any):
+def camera_rays(tables: RenderTables, params: RenderParams, data: Any):
+    """(ray origin, camera rotation, (H*W, 3) ray directions) of one env's camera: what the
+    rasteriser casts, public so tools can measure what a pixel sees."""
     cam_pos = jnp.asarray(data.cam_xpos).reshape((-1, 3))[tables.cam_id]
     cam_mat = jnp.asarray(data.cam_xmat).reshape((-1, 3, 3))[tables.cam_id]
     o = cam_pos + cam_mat @ params.cam_pos
@@ -446,7 +448,7 @@ def render_with_segmentation(tables: RenderTables, params: RenderParams,
     H, W = tables.height, tables.width
     pb, gb = _bit_widths(tables)
     poly, quad = _poses(tables, data)
-    o, Rc, d = _camera(tables, params, data)
+    o, Rc, d = camera_rays(tables, params, data)
     key = _nearest(tables, poly, quad, o, d, tables.znear)   # (HW,)
     bg = key == jnp.iinfo(jnp.int32).max
     plane = key & ((1 << pb) - 1)

@@ -2,11 +2,11 @@
 
 Other test modules may append fixtures below; keep this header first.
 """
-from mjx_envs import _xla_flags  # sets XLA_FLAGS before jax is imported
+from mjx_envs import xla_flags  # sets XLA_FLAGS before jax is imported
 
 # MuJoCo's reference renderer runs headless on OSMesa; without this a bare `pytest` picks GLFW,
 # which aborts the whole process (not a test) on a machine with no display.
-_xla_flags.set_mujoco_gl_default(headless=True)
+xla_flags.set_mujoco_gl_default(headless=True)
 
 from experiments import compile_cache
 

@@ -31,7 +31,7 @@ def test_flop_count_includes_the_encoder_convolutions():
                               hidden_dims=(32,), feature_dim=16)
     flops = {}
     for agent in ("s2p", "drqv2", "s2p_sac"):
-        spec = bench_learner._spec(agent, 24, cfg)
+        spec = bench_learner.agent_spec(agent, 24, cfg)
         mod = bench_learner.AGENTS[agent]
         state = jax.eval_shape(lambda k: mod.init(k, spec), jax.random.key(0))
         rb = jax.eval_shape(lambda: R.init(spec.replay_config(2, 16)))

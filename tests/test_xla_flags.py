@@ -3,7 +3,7 @@ import os
 import subprocess
 import sys
 
-from mjx_envs import _xla_flags
+from mjx_envs import xla_flags
 
 
 def test_importing_mjx_envs_sets_the_cpu_flag_before_jax():
@@ -12,7 +12,7 @@ def test_importing_mjx_envs_sets_the_cpu_flag_before_jax():
             "print(os.environ.get('XLA_FLAGS', ''))")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     flags = out.stdout.strip().splitlines()[-1] if out.stdout.strip() else ""
-    if _xla_flags._jaxlib_knows_flag():
+    if xla_flags.jaxlib_knows_flag():
         assert "--xla_cpu_use_fusion_emitters=false" in flags
     else:  # jaxlib >= 0.11 aborts on the unknown flag
         assert "--xla_cpu_use_fusion_emitters" not in flags
@@ -20,5 +20,5 @@ def test_importing_mjx_envs_sets_the_cpu_flag_before_jax():
 
 def test_existing_flags_are_kept(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x")
-    _xla_flags.ensure_cpu_flags()
+    xla_flags.ensure_cpu_flags()
     assert os.environ["XLA_FLAGS"].startswith("--xla_dump_to=/tmp/x")

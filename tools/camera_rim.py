@@ -90,7 +90,7 @@ def _render_fn(tables):
 
         def one(x):
             img, seg = render.render_with_segmentation(tables, params, x)
-            o, _, d = render._camera(tables, params, x)
+            o, _, d = render.camera_rays(tables, params, x)
             return img, seg, o, d
         _JITS[tables] = jax.jit(jax.vmap(one))
     return _JITS[tables]

@@ -12,7 +12,7 @@ import os
 _FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 
-def _jaxlib_knows_flag() -> bool:
+def jaxlib_knows_flag() -> bool:
     try:
         version = importlib.metadata.version("jaxlib")
     except importlib.metadata.PackageNotFoundError:
@@ -23,7 +23,7 @@ def _jaxlib_knows_flag() -> bool:
 
 def ensure_cpu_flags() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
-    if _FLAG not in flags and _jaxlib_knows_flag():
+    if _FLAG not in flags and jaxlib_knows_flag():
         os.environ["XLA_FLAGS"] = (flags + " " + _FLAG).strip()
 
 
