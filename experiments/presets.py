@@ -7,8 +7,9 @@ the calls a figure needs.
 """
 from __future__ import annotations
 
-TASKS = ("square", "rectangle", "horizontal", "vertical", "triangle", "trapezoid",
-         "rhombus", "x_shape", "v_shape", "rj45")
+from mjx_envs import shapes
+
+TASKS = shapes.TASKS   # the task registry's names (mjx_envs.shapes.PEG_TASKS)
 
 # The paper's appendix table (plus DrQ-v2 defaults where it is silent).
 DEFAULT = dict(frames=60_000, num_envs=64, num_seeds=1, utd=2, batch_size=256, image_size=96,

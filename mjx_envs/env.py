@@ -27,9 +27,6 @@ from mjx_envs import osc, randomize, render, scene, shapes
 # (solved once with C MuJoCo on the planar sub-chain q2, q4, q6, q7).
 NOMINAL_QPOS = (0.0, 0.73959, 0.0, -1.48741, 0.0, 0.91459, -1.5708)
 
-# Force-penalty weights of the paper (positive magnitudes, SPEC.md section 4).
-FORCE_PENALTY_WEIGHTS = {"x_shape": 0.8, "v_shape": 0.5}
-INSERTION_WEIGHTS = {"rj45": 70.0}
 STAGES = ("reaching", "alignment", "insertion", "completion")   # the reward's stages, PegInHole.stage's index
 
 
@@ -37,14 +34,14 @@ STAGES = ("reaching", "alignment", "insertion", "completion")   # the reward's s
 class RewardConfig:
     w_reach: float = 1.0
     w_align: float = 1.0
-    w_insert: float | None = None   # None: 40, or 70 for rj45 (paper)
+    w_insert: float | None = None   # None: the task's (shapes.PEG_TASKS; paper: 40, 70 for rj45)
     tanh_scale: float = 10.0        # lambda, 1/m
     align_dist: float = 0.005       # eps_a
     align_angle: float = 0.05       # delta_a, rad
     complete_dist: float = 0.001    # eps_f (below the 1.25 mm clearance: a bottomed peg must also be centred)
     force_penalty: bool = False
     force_threshold: float = 15.0   # N
-    force_weight: float | None = None  # None: paper's per-task weight (0.8 X, 0.5 V), else 0.5
+    force_weight: float | None = None  # None: the task's (shapes.PEG_TASKS; paper: 0.8 X, 0.5 V)
     # Deviation option (docs/learning.md), 0 = the paper: the reaching stage becomes
     # w_r (1 - tanh(lambda ds1)) (1 - tanh(k angle)), so the yaw is shaped before alignment.
     reach_orientation_scale: float = 0.0  # k, 1/rad
@@ -87,9 +84,7 @@ class EnvConfig:
                                  ls_iterations=self.ls_iterations, camera_mount=self.camera_mount)
 
     def validate(self) -> None:
-        if self.task not in shapes.TASKS:
-            raise ValueError(f"unknown task {self.task!r}; allowed: {', '.join(shapes.TASKS)}")
-        shapes.task_geometry(self.task, self.clearance)  # raises on a bad clearance
+        shapes.task_geometry(self.task, self.clearance)  # raises on an unknown task or a bad clearance
         scene.camera_mount(self.camera_mount)            # raises on an unknown mount
         for name in ("substeps", "max_episode_steps"):
             if int(getattr(self, name)) < 1:
@@ -148,8 +143,9 @@ class PegInHole:
                 self.mj_model, "wrist_cam", config.image_size, config.image_size, shadows=config.shadows)
         task = self.scene.task
         rc = config.reward
-        self.w_insert = rc.w_insert if rc.w_insert is not None else INSERTION_WEIGHTS.get(config.task, 40.0)
-        self.w_force = rc.force_weight if rc.force_weight is not None else FORCE_PENALTY_WEIGHTS.get(config.task, 0.5)
+        peg = shapes.peg_task(config.task)
+        self.w_insert = rc.w_insert if rc.w_insert is not None else peg.insertion_weight
+        self.w_force = rc.force_weight if rc.force_weight is not None else peg.force_weight
         self.hole_top = np.array([*self.scene.hole_xy, self.scene.hole_surface_z])
         self.hole_bottom = self.hole_top - np.array([0.0, 0.0, task.hole_depth])
         self._torque_limit = np.asarray(scene.TORQUE_LIMITS)

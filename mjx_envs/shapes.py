@@ -3,34 +3,29 @@
 MJX collides convex shapes only, so every peg is a union of convex polygons
 (extruded to prisms) and every hole is the fixture block minus the peg outline
 grown by the clearance, cut into convex pieces. Everything is generated from
-2-D outlines here; nothing is hand-typed per task.
+2-D outlines here; nothing is hand-typed per task. `PEG_TASKS` is the task
+registry: every task-keyed value (outline, reward weights) lives in its entry.
 
 Units: metres. The peg's insertion axis is z; outlines live in the x-y plane
 of the peg frame, centred on the peg's axis.
 
 Sources: the seven convex sections follow the MIT `tactile_envs` assets as
 listed in SPEC.md section 1. X-shape, V-shape and RJ45 are new in the paper and
-their dimensions are not given there: our readings are in `NEW_SHAPES_NOTE`.
+their dimensions are not given there: our readings are in their entries'
+`dimensions_note` (joined in `NEW_SHAPES_NOTE`).
 """
 from __future__ import annotations
 
 import dataclasses
 import math
+import types
+from typing import Callable, Mapping
 
 import numpy as np
 import shapely
 from shapely import affinity
 from shapely.geometry import Polygon, box as shapely_box
 from shapely.ops import unary_union
-
-TASKS = ("square", "rectangle", "horizontal", "vertical", "triangle",
-         "trapezoid", "rhombus", "x_shape", "v_shape", "rj45")
-
-NEW_SHAPES_NOTE = (
-    "x_shape: two 50x14 mm bars crossing at right angles, rotated 45 deg; "
-    "v_shape: two 40x12 mm bars meeting at the bottom at a 60 deg opening; "
-    "rj45: 8P8C plug scaled 2x (body 24x16 mm, latch tab 8x4 mm centred on a "
-    "long side). Chosen by us: the paper gives no dimensions.")
 
 MM = 1e-3
 PEG_HEIGHT = 30 * MM
@@ -72,38 +67,65 @@ def _v_shape(length: float, width: float, opening_deg: float) -> list[Polygon]:
     return [affinity.translate(h, -c.x, -c.y) for h in halves]
 
 
+def _x_shape(bar_length: float, bar_width: float) -> list[Polygon]:
+    """Two bars crossing at right angles, rotated 45 deg, as three disjoint convex pieces
+    (one long bar and two stubs: overlapping pieces double-count contacts)."""
+    long_bar = _rect(bar_width, bar_length, angle_deg=45.0)
+    stub_len = (bar_length - bar_width) / 2
+    offset = bar_width / 2 + stub_len / 2
+    return [long_bar] + [_rect(stub_len, bar_width, s * offset, 0.0, angle_deg=45.0) for s in (-1, 1)]
+
+
+def _rj45(body_w: float, body_h: float, tab_w: float, tab_h: float) -> list[Polygon]:
+    """A plug body with a latch tab on the middle of its top side, the bounding box centred on the axis."""
+    return [_rect(body_w, body_h, 0.0, -tab_h / 2), _rect(tab_w, tab_h, 0.0, body_h / 2)]
+
+
+@dataclasses.dataclass(frozen=True)
+class PegTask:
+    """One task: its peg's cross-section and the reward weights that depend on the task.
+
+    Everything keyed by task (env, presets, CLIs, tests) reads `PEG_TASKS`, so a
+    new peg shape is one entry there.
+    """
+    pieces: Callable[[], list[Polygon]]   # convex pieces (metres) whose union is the cross-section
+    insertion_weight: float = 40.0        # w_i of the insertion stage (paper: 70 for RJ45, else 40)
+    force_weight: float = 0.5             # w_f of the force penalty (paper: 0.8 X, 0.5 V; 0.5 elsewhere, ours)
+    dimensions_note: str = ""             # our reading of dimensions the paper does not give
+
+
+PEG_TASKS: Mapping[str, PegTask] = types.MappingProxyType({
+    "square": PegTask(lambda: [_rect(30 * MM, 30 * MM)]),
+    "rectangle": PegTask(lambda: [_rect(20 * MM, 10 * MM)]),
+    "horizontal": PegTask(lambda: [_rect(60 * MM, 20 * MM)]),
+    "vertical": PegTask(lambda: [_rect(20 * MM, 50 * MM)]),
+    "triangle": PegTask(lambda: [_regular_triangle(30 * MM)]),
+    "trapezoid": PegTask(lambda: [_trapezoid(40 * MM, 25 * MM, 12.99 * MM)]),
+    "rhombus": PegTask(lambda: [_rhombus(30 * MM, 50 * MM)]),
+    "x_shape": PegTask(lambda: _x_shape(50 * MM, 14 * MM), force_weight=0.8,
+                       dimensions_note="two 50x14 mm bars crossing at right angles, rotated 45 deg"),
+    "v_shape": PegTask(lambda: _v_shape(40 * MM, 12 * MM, 60.0), force_weight=0.5,
+                       dimensions_note="two 40x12 mm bars meeting at the bottom at a 60 deg opening"),
+    "rj45": PegTask(lambda: _rj45(24 * MM, 16 * MM, 8 * MM, 4 * MM), insertion_weight=70.0,
+                    dimensions_note="8P8C plug scaled 2x (body 24x16 mm, latch tab 8x4 mm centred on a "
+                                    "long side)"),
+})
+TASKS = tuple(PEG_TASKS)
+
+NEW_SHAPES_NOTE = "; ".join(f"{name}: {t.dimensions_note}" for name, t in PEG_TASKS.items()
+                            if t.dimensions_note) + ". Chosen by us: the paper gives no dimensions."
+
+
+def peg_task(task: str) -> PegTask:
+    """The registry entry of `task`; ValueError naming the allowed tasks."""
+    if task not in PEG_TASKS:
+        raise ValueError(f"unknown task {task!r}; allowed: {', '.join(TASKS)}")
+    return PEG_TASKS[task]
+
+
 def peg_pieces_2d(task: str) -> list[Polygon]:
     """Convex polygons whose union is the peg's cross-section."""
-    if task == "square":
-        return [_rect(30 * MM, 30 * MM)]
-    if task == "rectangle":
-        return [_rect(20 * MM, 10 * MM)]
-    if task == "horizontal":
-        return [_rect(60 * MM, 20 * MM)]
-    if task == "vertical":
-        return [_rect(20 * MM, 50 * MM)]
-    if task == "triangle":
-        return [_regular_triangle(30 * MM)]
-    if task == "trapezoid":
-        return [_trapezoid(40 * MM, 25 * MM, 12.99 * MM)]
-    if task == "rhombus":
-        return [_rhombus(30 * MM, 50 * MM)]
-    if task == "x_shape":
-        bar = 50 * MM, 14 * MM
-        # Three convex pieces, disjoint: one long bar and two stubs, so that the
-        # pieces do not overlap (overlapping pieces double-count contacts).
-        long_bar = _rect(bar[1], bar[0], angle_deg=45.0)
-        stub_len = (bar[0] - bar[1]) / 2
-        offset = bar[1] / 2 + stub_len / 2
-        stubs = [_rect(stub_len, bar[1], s * offset, 0.0, angle_deg=45.0) for s in (-1, 1)]
-        return [long_bar] + stubs
-    if task == "v_shape":
-        return _v_shape(40 * MM, 12 * MM, 60.0)
-    if task == "rj45":
-        body = _rect(24 * MM, 16 * MM, 0.0, -2 * MM)
-        tab = _rect(8 * MM, 4 * MM, 0.0, 8 * MM)  # sits on the body's top side
-        return [body, tab]
-    raise ValueError(f"unknown task {task!r}; allowed: {', '.join(TASKS)}")
+    return peg_task(task).pieces()
 
 
 def _as_polygons(geom) -> list[Polygon]:
@@ -225,12 +247,11 @@ class TaskGeometry:
 def task_geometry(task: str, clearance: float = DEFAULT_CLEARANCE, hole_depth: float = 25 * MM,
                   fixture_half_width: float = 80 * MM, fixture_height: float = 50 * MM) -> TaskGeometry:
     """Peg prisms and hole-wall prisms for a task, from its 2-D outline."""
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; allowed: {', '.join(TASKS)}")
+    peg = peg_task(task)
     if not (0.1 * MM <= clearance <= 5 * MM):
         raise ValueError(f"clearance {clearance!r} m out of range; allowed: 0.0001 to 0.005 m "
                          f"(default {DEFAULT_CLEARANCE})")
-    pieces = peg_pieces_2d(task)
+    pieces = peg.pieces()
     outline = unary_union(pieces)
     hole = outline.buffer(clearance, join_style="mitre", mitre_limit=10.0)
     hole = _simplify(hole)
