@@ -24,6 +24,8 @@ the next decision, so the replay can store the terminal observation.
 from __future__ import annotations
 
 import dataclasses
+import types
+from typing import Callable, Mapping
 
 import jax
 import jax.numpy as jnp
@@ -85,36 +87,44 @@ class Scheme:
         return sum(p.env_steps for p in self.streams)
 
 
-SCHEME_NAMES = ("s2p", "s2p_force", "s2p_sim2real", "drqv2", "drqv2_planned", "maple", "maple_force",
-                "single")
+@dataclasses.dataclass(frozen=True)
+class SchemeRecipe:
+    """A named scheme before its action repeat is chosen: `make_scheme` fills the repeat."""
+    default_repeat: int                              # the paper's action repeat of this scheme
+    streams: Callable[[int], tuple[Primitive, ...]]  # repeat -> the scheme's primitives
+
+
+# The paper's primitive schemes (SPEC.md sections 3 and 6), by name.
+SCHEMES: Mapping[str, SchemeRecipe] = types.MappingProxyType({
+    # unconstrained S2P: a_loc = (x, y, z, r), a_ins = (0, 0, z, 0)
+    "s2p": SchemeRecipe(1, lambda r: (Primitive(ALL, repeat=r), Primitive(Z, repeat=r))),
+    # force-constrained S2P: a_loc = (x, y, 0, r)
+    "s2p_force": SchemeRecipe(1, lambda r: (Primitive(XY_R, repeat=r), Primitive(Z, repeat=r))),
+    # sim2real S2P: a_loc = (x, y, z), a_ins = (0, 0, z)
+    "s2p_sim2real": SchemeRecipe(1, lambda r: (Primitive(XYZ, repeat=r), Primitive(Z, repeat=r))),
+    # one policy, action repeat 2
+    "drqv2": SchemeRecipe(2, lambda r: (Primitive(ALL, repeat=r),)),
+    # one policy, planned (x, y, 0, r) -> (0, 0, z, 0), AR 1
+    "drqv2_planned": SchemeRecipe(1, lambda r: (Primitive(ALL, plan=(XY_R, Z), repeat=r),)),
+    # one policy picks location (x, y, z, r) or insertion (0, 0, z, 0); AR 2
+    "maple": SchemeRecipe(2, lambda r: (Primitive(ALL, options=(ALL, Z), repeat=r),)),
+    # force-penalised MAPLE: location (x, y, 0, r) or insertion; AR 1
+    "maple_force": SchemeRecipe(1, lambda r: (Primitive(ALL, options=(XY_R, Z), repeat=r),)),
+    # one policy, one env step per decision (scripted policies, debugging)
+    "single": SchemeRecipe(1, lambda r: (Primitive(ALL, repeat=r),)),
+})
+SCHEME_NAMES = tuple(SCHEMES)
 
 
 def make_scheme(name: str, action_repeat: int | None = None, frame_stack: int = 3) -> Scheme:
     """The paper's primitive schemes by name; `action_repeat` None = the paper's default."""
-    def rep(default):
-        r = default if action_repeat is None else int(action_repeat)
-        if r < 1:
-            raise ValueError(f"action_repeat={action_repeat!r} must be >= 1")
-        return r
-    if name == "s2p":            # unconstrained: a_loc = (x, y, z, r), a_ins = (0, 0, z, 0)
-        streams = (Primitive(ALL, repeat=rep(1)), Primitive(Z, repeat=rep(1)))
-    elif name == "s2p_force":    # force-constrained: a_loc = (x, y, 0, r)
-        streams = (Primitive(XY_R, repeat=rep(1)), Primitive(Z, repeat=rep(1)))
-    elif name == "s2p_sim2real":  # a_loc = (x, y, z), a_ins = (0, 0, z)
-        streams = (Primitive(XYZ, repeat=rep(1)), Primitive(Z, repeat=rep(1)))
-    elif name == "drqv2":        # one policy, action repeat 2
-        streams = (Primitive(ALL, repeat=rep(2)),)
-    elif name == "drqv2_planned":  # one policy, planned (x, y, 0, r) -> (0, 0, z, 0), AR 1
-        streams = (Primitive(ALL, plan=(XY_R, Z), repeat=rep(1)),)
-    elif name == "maple":        # one policy picks location (x, y, z, r) or insertion (0, 0, z, 0); AR 2
-        streams = (Primitive(ALL, options=(ALL, Z), repeat=rep(2)),)
-    elif name == "maple_force":  # force-penalised: location (x, y, 0, r) or insertion; AR 1
-        streams = (Primitive(ALL, options=(XY_R, Z), repeat=rep(1)),)
-    elif name == "single":       # one policy, one env step per decision (scripted policies, debugging)
-        streams = (Primitive(ALL, repeat=rep(1)),)
-    else:
+    if name not in SCHEMES:
         raise ValueError(f"unknown scheme {name!r}; allowed: {', '.join(SCHEME_NAMES)}")
-    return Scheme(name=name, streams=streams, frame_stack=frame_stack)
+    recipe = SCHEMES[name]
+    repeat = recipe.default_repeat if action_repeat is None else int(action_repeat)
+    if repeat < 1:
+        raise ValueError(f"action_repeat={action_repeat!r} must be >= 1")
+    return Scheme(name=name, streams=recipe.streams(repeat), frame_stack=frame_stack)
 
 
 @struct.dataclass
