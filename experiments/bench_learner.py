@@ -29,7 +29,7 @@ import numpy as np
 
 from experiments import profile_trace
 from s2p_jax import replay as R, train
-from s2p_jax.agents import common, drqv2, maple, s2p_drqv2, s2p_sac, svea
+from s2p_jax.agents import drqv2, drqv2_core, maple, s2p_drqv2, s2p_sac, svea
 
 # --agents names -> agent modules (each with make_spec / init / update / update_many)
 AGENTS = {"s2p": s2p_drqv2, "drqv2": drqv2, "s2p_sac": s2p_sac, "maple": maple, "svea": svea}
@@ -44,7 +44,7 @@ def _flops(compiled) -> float:
     return float((ca or {}).get("flops", float("nan")))
 
 
-def count_flops(spec, state, rb, agent_mod=common) -> float:
+def count_flops(spec, state, rb, agent_mod=drqv2_core) -> float:
     """FLOPs of one `update` plus one `sample`, from XLA:CPU's cost analysis.
 
     Counted on CPU (abstract inputs, nothing runs) because XLA:GPU's cost
@@ -69,7 +69,7 @@ def count_flops(spec, state, rb, agent_mod=common) -> float:
     return f_upd + f_smp
 
 
-def agent_spec(agent: str, res: int, cfg: common.DrQV2Config):
+def agent_spec(agent: str, res: int, cfg: drqv2_core.DrQV2Config):
     """The spec of an --agents name on res x res frames, its unconstrained scheme's dims."""
     obs = (3, res, res, 3)
     if agent not in AGENTS:
@@ -106,7 +106,7 @@ def bench_one(agent: str, conv_dtype: str, conv_impl: str, batch: int, res: int,
 
 def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, precision, profile_dir,
                flops, augment_at_gather, num_seeds, seed_updates):
-    cfg = dataclasses.replace(common.DrQV2Config(), batch_size=batch, conv_dtype=conv_dtype,
+    cfg = dataclasses.replace(drqv2_core.DrQV2Config(), batch_size=batch, conv_dtype=conv_dtype,
                               conv_impl=conv_impl)
     if augment_at_gather is not None:
         cfg = dataclasses.replace(cfg, augment_at_gather=augment_at_gather)

@@ -259,7 +259,7 @@ def make_scheme(cfg: RunConfig):
 def agent_config(cfg: RunConfig):
     """The agent's config. The agents count agent steps; --stddev_schedule_unit=frames gives the
     schedule's 30000 in env frames as its duration in agent steps (30000 / frames per decision)."""
-    from s2p_jax.agents.common import DrQV2Config
+    from s2p_jax.agents.drqv2_core import DrQV2Config
     init, final, duration = DrQV2Config.stddev_schedule
     if cfg.stddev_schedule_unit == "frames":
         duration = duration / make_scheme(cfg).env_steps_per_decision

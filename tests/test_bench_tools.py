@@ -12,7 +12,7 @@ import pytest
 
 from experiments import bench_learner, profile_trace
 from s2p_jax import replay as R
-from s2p_jax.agents import common
+from s2p_jax.agents import drqv2_core
 
 
 def _conv_macs(res: int, channels, cin: int = 9) -> int:
@@ -27,7 +27,7 @@ def _conv_macs(res: int, channels, cin: int = 9) -> int:
 def test_flop_count_includes_the_encoder_convolutions():
     """S2P encodes 2 streams of obs (forward + backward) and next obs (forward): the count must
     exceed the conv work alone, and be about twice DrQ-v2's (one stream)."""
-    cfg = dataclasses.replace(common.DrQV2Config(), batch_size=8, channels=(8, 16),
+    cfg = dataclasses.replace(drqv2_core.DrQV2Config(), batch_size=8, channels=(8, 16),
                               hidden_dims=(32,), feature_dim=16)
     flops = {}
     for agent in ("s2p", "drqv2", "s2p_sac"):

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from s2p_jax import replay as R
-from s2p_jax.agents import common, drqv2, s2p_drqv2
-from s2p_jax.agents.common import DrQV2Config
+from s2p_jax.agents import drqv2, drqv2_core, s2p_drqv2
+from s2p_jax.agents.drqv2_core import DrQV2Config
 
 CFG = DrQV2Config(batch_size=5, channels=(4, 8), feature_dim=8, hidden_dims=(16, 12),
                   stddev_clips=(0.3, 0.2))
@@ -92,15 +92,15 @@ def _batch(rng, spec, b):
 def setup(request):
     spec = (s2p_drqv2.make_spec(OBS, config=CFG) if request.param == "s2p"
             else drqv2.make_spec(OBS, 4, config=CFG))
-    state = common.init(jax.random.key(0), spec)
-    other = common.init(jax.random.key(1), spec)   # a target critic unlike the online one
+    state = drqv2_core.init(jax.random.key(0), spec)
+    other = drqv2_core.init(jax.random.key(1), spec)   # a target critic unlike the online one
     state = state.replace(target_critic=other.params["critic"])
     return spec, state, _batch(np.random.default_rng(0), spec, 5)
 
 
 def test_encoder_matches_numpy(setup):
     spec, state, batch = setup
-    h = np.asarray(common.encode(spec, state.params["encoder"], batch.obs))
+    h = np.asarray(drqv2_core.encode(spec, state.params["encoder"], batch.obs))
     want = np.stack([np_encoder(state.params["encoder"], batch.obs[:, s])
                      for s in range(spec.num_streams)], 1)
     np.testing.assert_allclose(h, want, rtol=1e-4, atol=1e-5)
@@ -110,12 +110,12 @@ def test_td_target_critic_and_actor_loss_match_numpy(setup):
     spec, state, batch = setup
     f, a_max, std = spec.num_streams, max(spec.action_dims), 0.5
     p = state.params
-    h = np.asarray(common.encode(spec, p["encoder"], batch.obs), np.float64)
-    h_next = np.asarray(common.encode(spec, p["encoder"], batch.next_obs), np.float64)
+    h = np.asarray(drqv2_core.encode(spec, p["encoder"], batch.obs), np.float64)
+    h_next = np.asarray(drqv2_core.encode(spec, p["encoder"], batch.next_obs), np.float64)
     key = jax.random.key(7)
 
     # TD target
-    y = np.asarray(common.td_target(spec, p, state.target_critic, jnp.asarray(h_next, jnp.float32),
+    y = np.asarray(drqv2_core.td_target(spec, p, state.target_critic, jnp.asarray(h_next, jnp.float32),
                                     batch.reward, batch.discount, key, std))
     keys = jax.random.split(key, f)
     v = 0.0
@@ -127,15 +127,15 @@ def test_td_target_critic_and_actor_loss_match_numpy(setup):
     np.testing.assert_allclose(y, y_ref, rtol=1e-4, atol=1e-4)
 
     # critic loss: sum_k mean (sum_s Q_{s,k} - y)^2
-    actions = common.split_action(spec, jnp.asarray(batch.action))
-    loss, _ = common.critic_loss(spec, p["critic"], jnp.asarray(h, jnp.float32), actions, jnp.asarray(y_ref, jnp.float32))
+    actions = drqv2_core.split_action(spec, jnp.asarray(batch.action))
+    loss, _ = drqv2_core.critic_loss(spec, p["critic"], jnp.asarray(h, jnp.float32), actions, jnp.asarray(y_ref, jnp.float32))
     ref = sum(np.mean((sum(np_q(p["critic"], s, k, h[:, s], np.asarray(actions[s]), a_max)
                            for s in range(f)) - y_ref) ** 2) for k in range(2))
     np.testing.assert_allclose(loss, ref, rtol=1e-4, atol=1e-5)
 
     # actor loss: -mean sum_s min_k Q_{s,k}(h_s, a~_s)
     key2 = jax.random.key(8)
-    l_pi = common.actor_loss(spec, p["actor"], p["critic"], jnp.asarray(h, jnp.float32), key2, std)
+    l_pi = drqv2_core.actor_loss(spec, p["actor"], p["critic"], jnp.asarray(h, jnp.float32), key2, std)
     keys = jax.random.split(key2, f)
     tot = 0.0
     for s in range(f):
@@ -147,7 +147,7 @@ def test_td_target_critic_and_actor_loss_match_numpy(setup):
 
 def test_s2p_has_four_stacked_q_heads():
     spec = s2p_drqv2.make_spec(OBS, config=CFG)
-    state = common.init(jax.random.key(0), spec)
+    state = drqv2_core.init(jax.random.key(0), spec)
     k = state.params["critic"]["heads"]["mlp"]["hidden_0"]["kernel"]
     assert k.shape == (2, 2, CFG.feature_dim + 4, CFG.hidden_dims[0])
     assert [a["policy"]["out"]["kernel"].shape[-1] for a in state.params["actor"]] == [4, 1]
@@ -155,16 +155,16 @@ def test_s2p_has_four_stacked_q_heads():
 
 def test_act_shapes_and_schedule():
     spec = s2p_drqv2.make_spec(OBS, config=CFG)
-    state = common.init(jax.random.key(0), spec)
+    state = drqv2_core.init(jax.random.key(0), spec)
     obs = jnp.zeros((7, *OBS), jnp.uint8)
-    act = jax.jit(common.act, static_argnums=2)
+    act = jax.jit(drqv2_core.act, static_argnums=2)
     for stream, dim in [(0, 4), (1, 1)]:
         a = act(state, obs, stream, jax.random.key(1), 10**6, False)
         b = act(state, obs, stream, jax.random.key(1), 10**6, True)
         assert a.shape == b.shape == (7, dim)
         assert not np.allclose(a, b) and np.all(np.abs(b) <= 1)
-    assert float(common.linear_schedule((1.0, 0.1, 30000.0), 15000)) == pytest.approx(0.55)
-    assert float(common.linear_schedule((1.0, 0.1, 30000.0), 10**6)) == pytest.approx(0.1)
+    assert float(drqv2_core.linear_schedule((1.0, 0.1, 30000.0), 15000)) == pytest.approx(0.55)
+    assert float(drqv2_core.linear_schedule((1.0, 0.1, 30000.0), 10**6)) == pytest.approx(0.1)
 
 
 def _filled_replay(spec, num_envs=2, cap=16, n=14):
@@ -182,9 +182,9 @@ def _filled_replay(spec, num_envs=2, cap=16, n=14):
 def test_vmapped_two_seed_update_equals_single(make):
     from test_train import vmapped_seeds_match_single
     spec = make()
-    out_v, _ = vmapped_seeds_match_single(common, spec, _filled_replay(spec), step=100)
+    out_v, _ = vmapped_seeds_match_single(drqv2_core, spec, _filled_replay(spec), step=100)
     # the update moved the params
-    p0 = common.init(jax.random.split(jax.random.key(0), 2)[0], spec)
+    p0 = drqv2_core.init(jax.random.split(jax.random.key(0), 2)[0], spec)
     assert not np.allclose(out_v.params["encoder"]["conv_0"]["kernel"][0],
                            p0.params["encoder"]["conv_0"]["kernel"])
 
@@ -192,9 +192,9 @@ def test_vmapped_two_seed_update_equals_single(make):
 def test_bf16_conv_runs():
     cfg = dataclasses.replace(CFG, conv_dtype="bfloat16")
     spec = s2p_drqv2.make_spec(OBS, config=cfg)
-    state = common.init(jax.random.key(0), spec)
+    state = drqv2_core.init(jax.random.key(0), spec)
     rb = _filled_replay(spec)
-    out, m = jax.jit(common.update_many, static_argnums=4)(state, rb, jax.random.key(1), 0, 2)
+    out, m = jax.jit(drqv2_core.update_many, static_argnums=4)(state, rb, jax.random.key(1), 0, 2)
     assert np.isfinite(float(m["critic_loss"]))
     assert out.params["encoder"]["conv_0"]["kernel"].dtype == jnp.float32
 
@@ -226,13 +226,13 @@ def test_augment_at_gather_is_the_same_update(make):
     assert fused.replay_config(2, 8).pad == CFG.aug_pad and plain.replay_config(2, 8).pad == 0
     rb_plain, rb_fused = _filled_replay(plain), _filled_replay(fused)
     assert rb_fused.frames.shape[-3:] == (16 + 8, 16 + 8, 3)
-    um = jax.jit(common.update_many, static_argnums=4)
-    a, ma = um(common.init(jax.random.key(0), plain), rb_plain, jax.random.key(5), 100, 3)
-    b, mb = um(common.init(jax.random.key(0), fused), rb_fused, jax.random.key(5), 100, 3)
+    um = jax.jit(drqv2_core.update_many, static_argnums=4)
+    a, ma = um(drqv2_core.init(jax.random.key(0), plain), rb_plain, jax.random.key(5), 100, 3)
+    b, mb = um(drqv2_core.init(jax.random.key(0), fused), rb_fused, jax.random.key(5), 100, 3)
     assert not np.allclose(a.params["encoder"]["conv_0"]["kernel"],
-                           common.init(jax.random.key(0), plain).params["encoder"]["conv_0"]["kernel"])
+                           drqv2_core.init(jax.random.key(0), plain).params["encoder"]["conv_0"]["kernel"])
     jax.tree.map(lambda u, v: np.testing.assert_allclose(u, v, rtol=1e-5, atol=1e-6), a.params, b.params)
     jax.tree.map(lambda u, v: np.testing.assert_allclose(u, v, rtol=1e-5, atol=1e-6), ma, mb)
     wrong = R.init(dataclasses.replace(plain.replay_config(2, 8), pad=2))
     with pytest.raises(ValueError, match="padded by 2.*aug_pad=4"):
-        um(common.init(jax.random.key(0), plain), wrong, jax.random.key(5), 100, 1)
+        um(drqv2_core.init(jax.random.key(0), plain), wrong, jax.random.key(5), 100, 1)

@@ -12,7 +12,7 @@ import jax
 import pytest
 
 import toy_pixel_env as T
-from s2p_jax.agents.common import DrQV2Config
+from s2p_jax.agents.drqv2_core import DrQV2Config
 
 AGENT = DrQV2Config(batch_size=64, channels=(16, 32, 32), feature_dim=50, hidden_dims=(128, 128),
                     conv_impl="im2col", lr=3e-4, stddev_schedule=(1.0, 0.1, 8000.0),

@@ -13,7 +13,7 @@ import pytest
 import toy_pixel_env as T
 from test_learner_agent import OBS, _batch, _filled_replay, np_mlp, np_q, np_trunk
 from test_learner_sac import np_policy
-from s2p_jax.agents import common, maple
+from s2p_jax.agents import drqv2_core, maple
 from s2p_jax.agents.maple import MAPLEConfig
 
 CFG = MAPLEConfig(batch_size=8, channels=(4, 8), feature_dim=8, hidden_dims=(16, 12))
@@ -21,7 +21,7 @@ K, P = 2, 4
 # jitted (spec static): compiled once and kept in the persistent cache, where op-by-op
 # eager calls compile every small op again in each process (~10 s for one init)
 init = jax.jit(maple.init, static_argnums=1)
-encode = jax.jit(common.encode, static_argnums=0)
+encode = jax.jit(drqv2_core.encode, static_argnums=0)
 
 
 def np_logits(task, h):
@@ -55,7 +55,7 @@ def setup():
 
 
 def test_make_spec_initial_temperatures_and_entropy_targets():
-    spec = maple.make_spec(OBS, 6, common.DrQV2Config(batch_size=7, lr=3e-4, channels=(4, 8), feature_dim=8,
+    spec = maple.make_spec(OBS, 6, drqv2_core.DrQV2Config(batch_size=7, lr=3e-4, channels=(4, 8), feature_dim=8,
                                                       hidden_dims=(16, 12)))
     assert isinstance(spec.config, MAPLEConfig) and spec.action_dims == (6,) and spec.num_streams == 1
     assert (spec.config.batch_size, spec.config.lr, spec.config.one_hot_factor) == (7, 3e-4, 0.5)

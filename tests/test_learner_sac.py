@@ -12,7 +12,7 @@ import pytest
 
 import toy_pixel_env as T
 from test_learner_agent import OBS, _batch, _filled_replay, np_mlp, np_q, np_trunk
-from s2p_jax.agents import common, s2p_sac, sac
+from s2p_jax.agents import drqv2_core, s2p_sac, sac
 from s2p_jax.agents.sac import SACConfig
 
 CFG = SACConfig(batch_size=5, channels=(4, 8), feature_dim=8, hidden_dims=(16, 12))
@@ -48,7 +48,7 @@ def _eps(key, spec, b):
 
 
 def test_make_spec_keeps_the_cli_config_and_adds_sac_defaults():
-    spec = s2p_sac.make_spec(OBS, config=common.DrQV2Config(batch_size=7, lr=3e-4))
+    spec = s2p_sac.make_spec(OBS, config=drqv2_core.DrQV2Config(batch_size=7, lr=3e-4))
     assert isinstance(spec.config, SACConfig) and spec.action_dims == (4, 1)
     assert (spec.config.batch_size, spec.config.lr, spec.config.init_temperature) == (7, 3e-4, 0.1)
     state = s2p_sac.init(jax.random.key(0), spec)
@@ -76,8 +76,8 @@ def test_td_target_actor_and_temperature_losses_match_numpy(setup):
     p = state.params
     alpha = np.exp(np.asarray(p["log_alpha"], np.float64))
     actor = [jax.tree.map(np.asarray, p["actor"][s]) for s in range(f)]
-    h = np.asarray(common.encode(spec, p["encoder"], batch.obs), np.float64)
-    h_next = np.asarray(common.encode(spec, p["encoder"], batch.next_obs), np.float64)
+    h = np.asarray(drqv2_core.encode(spec, p["encoder"], batch.obs), np.float64)
+    h_next = np.asarray(drqv2_core.encode(spec, p["encoder"], batch.next_obs), np.float64)
 
     # y = R + disc * sum_s (min_k Qbar - alpha_s log pi_s)
     key = jax.random.key(7)
@@ -137,7 +137,7 @@ def test_act_samples_while_exploring_and_is_tanh_mean_in_eval():
     st = st.replace(params={**st.params, "actor": jax.tree.map(lambda x: x + 0.3, st.params["actor"])})
     obs = jnp.asarray(np.random.default_rng(0).integers(0, 256, (6, *OBS), dtype=np.uint8))
     act = jax.jit(s2p_sac.act, static_argnums=2)
-    h = common.encode(spec, st.params["encoder"], obs)
+    h = drqv2_core.encode(spec, st.params["encoder"], obs)
     mu, _ = sac.actors(spec)[1].apply({"params": st.params["actor"][1]}, h)
     ev = act(st, obs, 1, jax.random.key(1), 10**6, False)
     np.testing.assert_allclose(ev, jnp.tanh(mu), rtol=1e-6)

@@ -10,7 +10,7 @@ import numpy as np
 
 from test_learner_agent import OBS, _batch, _filled_replay, np_actor, np_encoder, np_noisy, np_q
 from s2p_jax import augment
-from s2p_jax.agents import common, s2p_drqv2, svea
+from s2p_jax.agents import drqv2_core, s2p_drqv2, svea
 from s2p_jax.agents.svea import SVEAConfig
 
 CFG = SVEAConfig(batch_size=5, channels=(4, 8), feature_dim=8, hidden_dims=(16, 12),
@@ -57,7 +57,7 @@ def test_texture_bank_is_deterministic_with_the_frame_shape():
 
 
 def test_make_spec_is_sim2real_and_keeps_the_cli_config():
-    spec = svea.make_spec(OBS, config=common.DrQV2Config(batch_size=7, lr=3e-4))
+    spec = svea.make_spec(OBS, config=drqv2_core.DrQV2Config(batch_size=7, lr=3e-4))
     assert isinstance(spec.config, SVEAConfig) and spec.action_dims == (3, 1)
     c = spec.config
     assert (c.batch_size, c.lr, c.svea_alpha, c.svea_beta, c.overlay_alpha, c.num_overlay_images) == \
@@ -104,7 +104,7 @@ def test_beta_zero_is_exactly_s2p_drqv2():
     (unpadded batch and the padded buffer's update_many) with the same keys."""
     base = dict(batch_size=5, channels=(4, 8), feature_dim=8, hidden_dims=(16, 12))
     s_spec = svea.make_spec(OBS, 4, 1, config=SVEAConfig(**base, svea_alpha=1.0, svea_beta=0.0))
-    d_spec = s2p_drqv2.make_spec(OBS, config=common.DrQV2Config(**base))
+    d_spec = s2p_drqv2.make_spec(OBS, config=drqv2_core.DrQV2Config(**base))
     s0, d0 = svea.init(jax.random.key(0), s_spec), s2p_drqv2.init(jax.random.key(0), d_spec)
     batch = _batch(np.random.default_rng(0), d_spec, 5)
     eq = lambda a, b: jax.tree.map(np.testing.assert_array_equal, a, b)  # noqa: E731

@@ -18,10 +18,10 @@ from flax import struct
 
 import toy_pixel_env as T
 from s2p_jax import checkpoint, train
-from s2p_jax.agents import common, drqv2, s2p_drqv2
+from s2p_jax.agents import drqv2, drqv2_core, s2p_drqv2
 
 CFG = T.ToyConfig(res=16, decisions=6)
-AGENT = common.DrQV2Config(batch_size=8, channels=(8, 8), feature_dim=8, hidden_dims=(16,),
+AGENT = drqv2_core.DrQV2Config(batch_size=8, channels=(8, 8), feature_dim=8, hidden_dims=(16,),
                            conv_impl="im2col", num_expl_steps=20, aug_pad=1)
 
 
@@ -111,7 +111,7 @@ def guarded_chunk(env, agent, spec, tcfg=TCFG):
 
 @pytest.fixture(scope="module")
 def fns():
-    return train.make_train(ENV, common, SPEC, TCFG)
+    return train.make_train(ENV, drqv2_core, SPEC, TCFG)
 
 
 def _host(m):
@@ -136,7 +136,7 @@ def test_warmup_then_utd_updates(fns):
 def test_seed_updates_map_equals_vmap(fns):
     """lax.map over seeds (dense convs per seed) is the same loop as vmap (grouped convs)."""
     init, run_chunk, _ = fns
-    _, run_map, _ = train.make_train(ENV, common, SPEC, dataclasses.replace(TCFG, seed_updates="map"))
+    _, run_map, _ = train.make_train(ENV, drqv2_core, SPEC, dataclasses.replace(TCFG, seed_updates="map"))
     a = b = jax.jit(init)(train.seed_keys(0, 2))
     for _ in range(2):
         a, ma = run_chunk(jax.tree.map(jnp.copy, a))
@@ -146,7 +146,7 @@ def test_seed_updates_map_equals_vmap(fns):
     jax.tree.map(lambda u, v: np.testing.assert_allclose(u, v, rtol=1e-4, atol=1e-5),
                  a.seeds.agent.params, b.seeds.agent.params)
     with pytest.raises(ValueError, match="seed_updates 'pmap'"):
-        train.make_train(ENV, common, SPEC, dataclasses.replace(TCFG, seed_updates="pmap"))
+        train.make_train(ENV, drqv2_core, SPEC, dataclasses.replace(TCFG, seed_updates="pmap"))
 
 
 def test_chunk_has_no_host_transfers(fns):
@@ -204,15 +204,15 @@ import sys; sys.path.insert(0, {os.path.dirname(__file__)!r})
 import dataclasses, jax, numpy as np
 import test_train as TT
 from s2p_jax import train
-from s2p_jax.agents import common
+from s2p_jax.agents import drqv2_core
 assert len(jax.devices()) == 2
 mesh = jax.sharding.Mesh(np.array(jax.devices()), ("d",))
 for seeds in (2, 1):
     tcfg = dataclasses.replace(TT.TCFG, num_seeds=seeds)
-    init0, _, _ = train.make_train(TT.ENV, common, TT.SPEC, tcfg)
+    init0, _, _ = train.make_train(TT.ENV, drqv2_core, TT.SPEC, tcfg)
     keys = train.seed_keys(0, seeds)
     sh = train.state_shardings(jax.eval_shape(init0, keys), mesh)
-    init, run_chunk, _ = train.make_train(TT.ENV, common, TT.SPEC, tcfg, sh)
+    init, run_chunk, _ = train.make_train(TT.ENV, drqv2_core, TT.SPEC, tcfg, sh)
     st = jax.jit(init, out_shardings=sh)(keys)
     st, m = run_chunk(st)
     spec = st.seeds.replay.frames.sharding.spec
@@ -308,7 +308,7 @@ def test_success_discount_follows_the_truncation_reading(terminal):
                             nxt.replace(done=jnp.ones((), bool), succ=jnp.ones((), bool)))
     env = dataclasses.replace(ENV, step_stream=always_succeed)
     cfg = dataclasses.replace(TCFG, num_seeds=1, warmup_frames=10_000, terminal_on_success=terminal)
-    init, run_chunk, _ = train.make_train(env, common, SPEC, cfg)
+    init, run_chunk, _ = train.make_train(env, drqv2_core, SPEC, cfg)
     st, _ = run_chunk(jax.jit(init)(train.seed_keys(0, 1)))
     rb = st.seeds.replay
     written = np.arange(rb.reward.shape[-1]) < int(np.asarray(rb.pos).reshape(-1)[0])
@@ -324,7 +324,7 @@ def test_eval_reports_final_state_diagnostics_and_max_stage():
         "stage": (s.toy.t == 1).astype(jnp.float32), "decisions": s.toy.t.astype(jnp.float32)},
         stage_names=("low", "high"))
     cfg = dataclasses.replace(TCFG, num_seeds=1)
-    init, _, evaluate = train.make_train(env, common, SPEC, cfg)
+    init, _, evaluate = train.make_train(env, drqv2_core, SPEC, cfg)
     st = jax.jit(init)(train.seed_keys(0, 1))
     m, video = evaluate(st.seeds.agent, train.eval_keys(0, 1, 0))
     m = {k: float(np.asarray(v)[0]) for k, v in m.items()}
@@ -349,7 +349,7 @@ def test_agent_step_counts_decisions():
     def update_many(state, replay, rng, step, num_updates):
         return state, {"step_seen": jnp.asarray(step, jnp.float32)}
 
-    rec = types.SimpleNamespace(init=common.init, act=act, update_many=update_many)
+    rec = types.SimpleNamespace(init=drqv2_core.init, act=act, update_many=update_many)
     # one seed; warm-up 32 frames = 8 vector steps: only the 8th (last) one updates
     tcfg = dataclasses.replace(TCFG, num_seeds=1, warmup_frames=32)
     init, run_chunk, _ = train.make_train(ENV, rec, SPEC, tcfg)
@@ -376,10 +376,10 @@ def test_blowups_and_nonfinite_losses_are_counted():
     from experiments import run
 
     def nan_update_many(state, replay, rng, step, num_updates):
-        state, m = common.update_many(state, replay, rng, step, num_updates)
+        state, m = drqv2_core.update_many(state, replay, rng, step, num_updates)
         return state, {**m, "critic_loss": m["critic_loss"] * jnp.nan}
 
-    agent = types.SimpleNamespace(init=common.init, act=common.act, update_many=nan_update_many)
+    agent = types.SimpleNamespace(init=drqv2_core.init, act=drqv2_core.act, update_many=nan_update_many)
     env = dataclasses.replace(ENV, blowup=lambda s: ~s.succ)
     init, run_chunk, _ = train.make_train(env, agent, SPEC, TCFG)
     st = jax.jit(init)(train.seed_keys(0, 2))
@@ -397,7 +397,7 @@ def test_blowups_and_nonfinite_losses_are_counted():
     assert total_eps > 0
     assert run.nonfinite_streaks([2, 2], [8, 8], [8, 4]) == [3, 0]          # one finite round resets
     # the plain env counts none, and finite updates count no non-finite ones
-    init, run_chunk, _ = train.make_train(ENV, common, SPEC, TCFG)
+    init, run_chunk, _ = train.make_train(ENV, drqv2_core, SPEC, TCFG)
     st = jax.jit(init)(train.seed_keys(0, 2))
     for _ in range(2):
         st, m = run_chunk(st)

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from s2p_jax import replay as R
-from s2p_jax.agents import common, maple, sac
+from s2p_jax.agents import drqv2_core, maple, sac
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,10 +195,10 @@ def make_train_chunk(cfg: ToyConfig, num_envs: int, chunk: int, updates_per_step
 
 
 def _module(spec):
-    """The agent module of a spec by its config: MAPLE, the SAC family or DrQ-v2's `common`."""
+    """The agent module of a spec by its config: MAPLE, the SAC family or `drqv2_core` (DrQ-v2, S2P-DrQ-v2)."""
     if isinstance(spec.config, maple.MAPLEConfig):
         return maple
-    return sac if isinstance(spec.config, sac.SACConfig) else common
+    return sac if isinstance(spec.config, sac.SACConfig) else drqv2_core
 
 
 def _algo(agent_state):
@@ -240,7 +240,7 @@ def make_eval(cfg: ToyConfig, num_envs: int):
     return evaluate
 
 
-def toy_spec(cfg: ToyConfig, agent_cfg: common.DrQV2Config):
+def toy_spec(cfg: ToyConfig, agent_cfg: drqv2_core.DrQV2Config):
     """S2P-DrQ-v2 / DrQ-v2 / MAPLE by scheme; a SACConfig gives S2P-SAC (s2p scheme)."""
     from s2p_jax.agents import drqv2, s2p_drqv2, s2p_sac
     obs = (cfg.stack, cfg.res, cfg.res, 3)

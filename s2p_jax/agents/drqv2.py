@@ -1,12 +1,12 @@
 """DrQ-v2 baseline (Yarats et al. 2022): one actor, two Q heads, one stream.
 
-The update is the F = 1 case of `common`; this module fixes the spec.
+The update is the F = 1 case of `drqv2_core`; this module fixes the spec.
 """
 from __future__ import annotations
 
 import dataclasses
 
-from s2p_jax.agents.common import (AgentSpec, AgentState, DrQV2Config, act, init,  # noqa: F401
+from s2p_jax.agents.drqv2_core import (AgentSpec, AgentState, DrQV2Config, act, init,  # noqa: F401
                                    update, update_many)
 
 

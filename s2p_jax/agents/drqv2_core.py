@@ -1,4 +1,4 @@
-"""Building blocks shared by DrQ-v2, S2P-DrQ-v2 and the SAC family (`sac.py`).
+"""DrQ-v2 on F observation streams (F = 1: DrQ-v2, F = 2: S2P-DrQ-v2); the SAC family reuses its blocks.
 
 The agent is written for F observation streams, each with its own actor and
 its own critic (a trunk shared by `num_q` Q heads, as DrQ-v2), and ONE shared

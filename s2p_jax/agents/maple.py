@@ -10,7 +10,7 @@ primitive's parameters (a primitive with fewer uses the first ones).
   Q_j(h, (one_hot(k), a)), j = 1, 2, with Polyak targets: DrQ-v2's critic, F = 1
 
   y       = R_n + disc_n * (min_j Qbar_j(h', k', a') - alpha_p log pi_p(a'|h',k') - alpha_s log pi_s(k'|h'))
-  L_Q     = common.critic_loss
+  L_Q     = drqv2_core.critic_loss
   L_pi    = mean_B sum_k pi_s(k|h) (alpha_p log pi_p(a_k|h,k) + alpha_s log pi_s(k|h) - min_j Q_j(h, k, a_k))
   L_alpha = -log alpha_s sg(mean_B sum_k pi_s(k) (log pi_s(k) + Hbar_s))
             -log alpha_p sg(mean_B sum_k pi_s(k) (log pi_p(a_k) + Hbar_p))
@@ -37,8 +37,8 @@ import jax
 import jax.numpy as jnp
 
 from s2p_jax import replay as replay_lib
-from s2p_jax.agents import common, sac
-from s2p_jax.agents.common import AgentSpec, DrQV2Config
+from s2p_jax.agents import drqv2_core, sac
+from s2p_jax.agents.drqv2_core import AgentSpec, DrQV2Config
 from s2p_jax.agents.sac import SACConfig, SACState, squashed_sample
 from s2p_jax.networks import CategoricalActor, GaussianActor
 
@@ -122,7 +122,7 @@ def env_action(spec: AgentSpec, k, params):
 
 def _q_min(spec: AgentSpec, critic_params, h, action):
     """min_j Q_j(h, action) for h (B, repr), action (B, K + P)."""
-    return common.critic_q(spec, critic_params, h[:, None], (action,))[0].min(axis=0)
+    return drqv2_core.critic_q(spec, critic_params, h[:, None], (action,))[0].min(axis=0)
 
 
 def act(state: SACState, obs, stream: int, rng, step, explore):
@@ -130,7 +130,7 @@ def act(state: SACState, obs, stream: int, rng, step, explore):
     params ~ pi_p(k) while exploring (uniform k and params during the first
     num_expl_steps); argmax k and tanh(mean) of its network otherwise."""
     spec, c = state.spec, state.spec.config
-    h = common.encode(spec, state.params["encoder"], obs)
+    h = drqv2_core.encode(spec, state.params["encoder"], obs)
     logits, mu, log_std = heads(spec, state.params["actor"], h)
     k_c, k_n, k_uc, k_up = jax.random.split(rng, 4)
     k = _sample_choice(k_c, logits)
@@ -204,8 +204,8 @@ learn = functools.partial(sac.learn_step, LOSSES)
 
 
 def update(state: SACState, batch: replay_lib.Batch, rng, step):
-    return common.update(state, batch, rng, step, learn)
+    return drqv2_core.update(state, batch, rng, step, learn)
 
 
 def update_many(state: SACState, replay: replay_lib.ReplayState, rng, step, num_updates: int):
-    return common.update_many(state, replay, rng, step, num_updates, learn)
+    return drqv2_core.update_many(state, replay, rng, step, num_updates, learn)

@@ -2,11 +2,11 @@
 
 Stream 0 = location (o_loc -> a_loc), stream 1 = insertion (o_ins -> a_ins).
 Q_phi1,2 on (h_loc, a_loc) and Q_varphi1,2 on (h_ins, a_ins) are the critic
-params stacked (2 streams, 2 heads); the losses are `common`'s F = 2 case.
+params stacked (2 streams, 2 heads); the losses are `drqv2_core`'s F = 2 case.
 """
 from __future__ import annotations
 
-from s2p_jax.agents.common import (AgentSpec, AgentState, DrQV2Config, act, init,  # noqa: F401
+from s2p_jax.agents.drqv2_core import (AgentSpec, AgentState, DrQV2Config, act, init,  # noqa: F401
                                    update, update_many)
 
 LOC, INS = 0, 1

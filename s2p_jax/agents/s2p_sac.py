@@ -6,7 +6,7 @@ and the shared encoder of S2P-DrQ-v2. The equations are `sac`'s F = 2 case.
 """
 from __future__ import annotations
 
-from s2p_jax.agents.common import AgentSpec, DrQV2Config
+from s2p_jax.agents.drqv2_core import AgentSpec, DrQV2Config
 from s2p_jax.agents.sac import SACConfig, SACState, act, init, update, update_many  # noqa: F401
 
 LOC, INS = 0, 1

@@ -1,7 +1,7 @@
 """The SAC family on the shared DrQ-v2 blocks: S2P-SAC (paper Eq. sac_s2p), F streams.
 
   y       = R_n + disc_n * sum_s (min_k Qbar_{s,k}(h'_s, a'_s) - alpha_s log pi_s(a'_s | h'_s))
-  L_Q     = common.critic_loss (the paper: "can also be obtained via Eq. new_drqv2_critic_loss")
+  L_Q     = drqv2_core.critic_loss (the paper: "can also be obtained via Eq. new_drqv2_critic_loss")
   L_pi    = mean_B sum_s (alpha_s log pi_s(a~_s | h_s) - min_k Q_{s,k}(sg(h_s), a~_s))
   L_alpha = sum_s mean_B -alpha_s (log pi_s(a~_s | h_s) + Hbar_s)       (log pi detached)
 
@@ -12,7 +12,7 @@ table). The paper names entropy targets per primitive but gives no values: we
 use SAC's -dim(a_s) unless `target_entropy` says otherwise (docs/learner.md).
 
 Encoder, critics, replay, augmentation and the UTD scan are DrQ-v2's
-(`common`); the order is DrQ (SAC)'s and drqv2.py's: critic (+encoder) step,
+(`drqv2_core`); the order is DrQ (SAC)'s and drqv2.py's: critic (+encoder) step,
 then the actor and temperature steps on the detached features with the
 updated critic, then Polyak. Acting: a sample of pi while exploring (uniform
 during the first `num_expl_steps`), tanh(mean) in evaluation.
@@ -29,8 +29,8 @@ import optax
 from flax import struct
 
 from s2p_jax import replay as replay_lib
-from s2p_jax.agents import common
-from s2p_jax.agents.common import AgentSpec, DrQV2Config
+from s2p_jax.agents import drqv2_core
+from s2p_jax.agents.drqv2_core import AgentSpec, DrQV2Config
 from s2p_jax.networks import GaussianActor
 
 
@@ -67,13 +67,13 @@ def target_entropy(spec: AgentSpec) -> jnp.ndarray:
 
 
 def new_state(rng: jax.Array, spec: AgentSpec, init_actor, num_alpha: int) -> SACState:
-    """DrQ-v2's encoder, critic, target and Adam (`common.init`), the actor params of
+    """DrQ-v2's encoder, critic, target and Adam (`drqv2_core.init`), the actor params of
     init_actor(rng, h) for features h (1, repr), and `num_alpha` temperatures at
     `init_temperature`, each with its Adam state."""
     k_base, k_act = jax.random.split(rng)
-    base = common.init(k_base, spec)
+    base = drqv2_core.init(k_base, spec)
     dummy = jnp.zeros((1, *spec.obs_shape), jnp.uint8)
-    h = jnp.zeros_like(common.encode(spec, base.params["encoder"], dummy))
+    h = jnp.zeros_like(drqv2_core.encode(spec, base.params["encoder"], dummy))
     actor_params = init_actor(k_act, h)
     log_alpha = jnp.full((num_alpha,), math.log(spec.config.init_temperature), jnp.float32)
     opt = optax.adam(spec.config.lr)
@@ -108,7 +108,7 @@ def act(state: SACState, obs, stream: int, rng, step, explore):
     """Action of policy `stream` for (N, S, H, W, 3) obs: a sample while exploring
     (uniform during the first num_expl_steps), tanh(mean) otherwise."""
     spec, c = state.spec, state.spec.config
-    h = common.encode(spec, state.params["encoder"], obs)
+    h = drqv2_core.encode(spec, state.params["encoder"], obs)
     mu, log_std = actors(spec)[stream].apply({"params": state.params["actor"][stream]}, h)
     k_n, k_u = jax.random.split(rng)
     sample, _ = squashed_sample(mu, log_std, jax.random.normal(k_n, mu.shape))
@@ -122,7 +122,7 @@ def td_target(spec: AgentSpec, params, target_critic, h_next, reward, discount, 
     keys = jax.random.split(rng, spec.num_streams)
     a_next, logp = zip(*(policy(spec, params["actor"], s, h_next[:, s], keys[s])
                          for s in range(spec.num_streams)))
-    q_next = common.critic_q(spec, target_critic, h_next, a_next).min(axis=1)      # (F, B)
+    q_next = drqv2_core.critic_q(spec, target_critic, h_next, a_next).min(axis=1)      # (F, B)
     alpha = jnp.exp(params["log_alpha"])[:, None]
     v = (q_next - alpha * jnp.stack(logp)).sum(axis=0)
     return jax.lax.stop_gradient(reward + discount * v)
@@ -134,7 +134,7 @@ def actor_loss(spec: AgentSpec, actor_params, critic_params, log_alpha, h, rng):
     keys = jax.random.split(rng, spec.num_streams)
     a, logp = zip(*(policy(spec, actor_params, s, h[:, s], keys[s]) for s in range(spec.num_streams)))
     logp = jnp.stack(logp)                                                           # (F, B)
-    q = common.critic_q(spec, critic_params, h, a).min(axis=1)                      # (F, B)
+    q = drqv2_core.critic_q(spec, critic_params, h, a).min(axis=1)                      # (F, B)
     alpha = jax.lax.stop_gradient(jnp.exp(log_alpha))[:, None]
     return jnp.mean(jnp.sum(alpha * logp - q, axis=0)), logp
 
@@ -165,17 +165,17 @@ class Losses:
 
 
 def learn_step(losses: Losses, state: SACState, batch: replay_lib.Batch, k_tgt, k_act, step):
-    """`common.update`'s step after augmentation for a SAC-family agent: target, critic
+    """`drqv2_core.update`'s step after augmentation for a SAC-family agent: target, critic
     (+encoder) step, then the actor and temperature steps on the detached features and
     the updated critic, then Polyak."""
     spec, c = state.spec, state.spec.config
     opt = optax.adam(c.lr)
-    actions = common.split_action(spec, batch.action)
+    actions = drqv2_core.split_action(spec, batch.action)
     params = state.params
-    h_next = jax.lax.stop_gradient(common.encode(spec, params["encoder"], batch.next_obs))
+    h_next = jax.lax.stop_gradient(drqv2_core.encode(spec, params["encoder"], batch.next_obs))
     y = losses.td_target(spec, params, state.target_critic, h_next, batch.reward, batch.discount, k_tgt)
 
-    cp, critic_opt, l_q, h, q = common.critic_step(state, batch.obs, actions, y)
+    cp, critic_opt, l_q, h, q = drqv2_core.critic_step(state, batch.obs, actions, y)
     (l_pi, aux), ga = jax.value_and_grad(
         lambda ap: losses.actor_loss(spec, ap, cp["critic"], params["log_alpha"], h, k_act),
         has_aux=True)(params["actor"])
@@ -189,7 +189,7 @@ def learn_step(losses: Losses, state: SACState, batch: replay_lib.Batch, k_tgt, 
     new = state.replace(
         params={"encoder": cp["encoder"], "actor": actor_params, "critic": cp["critic"],
                 "log_alpha": log_alpha},
-        target_critic=common.polyak(state.target_critic, cp["critic"], c.tau),
+        target_critic=drqv2_core.polyak(state.target_critic, cp["critic"], c.tau),
         critic_opt=critic_opt, actor_opt=actor_opt, alpha_opt=alpha_opt)
     metrics = {"critic_loss": l_q, "actor_loss": l_pi, "alpha_loss": l_a, "critic_q": q.mean(),
                "critic_target_q": y.mean(), "batch_reward": batch.reward.mean(),
@@ -212,8 +212,8 @@ def learn(state: SACState, batch: replay_lib.Batch, k_tgt, k_act, step):
 
 
 def update(state: SACState, batch: replay_lib.Batch, rng, step):
-    return common.update(state, batch, rng, step, learn)
+    return drqv2_core.update(state, batch, rng, step, learn)
 
 
 def update_many(state: SACState, replay: replay_lib.ReplayState, rng, step, num_updates: int):
-    return common.update_many(state, replay, rng, step, num_updates, learn)
+    return drqv2_core.update_many(state, replay, rng, step, num_updates, learn)

@@ -4,7 +4,7 @@ trained on two data streams, for sim2real.
   weak(o)   = random shift (DrQ-v2's; at gather for a padded buffer)
   strong(o) = overlay(weak(o)) = (1 - overlay_alpha) weak(o) + overlay_alpha img
   y         = S2P-DrQ-v2's joint target from weak(o') only
-  L_Q       = svea_alpha L_Q(weak(o)) + svea_beta L_Q(strong(o))   (common.critic_loss each)
+  L_Q       = svea_alpha L_Q(weak(o)) + svea_beta L_Q(strong(o))   (drqv2_core.critic_loss each)
 
 as nicklashansen/dmcontrol-generalization's algorithms/svea.py: both views
 go through the shared encoder and the four Q heads as one concatenated batch,
@@ -25,8 +25,8 @@ import jax
 import numpy as np
 
 from s2p_jax import augment, replay as replay_lib
-from s2p_jax.agents import common
-from s2p_jax.agents.common import AgentSpec, AgentState, DrQV2Config, act, init  # noqa: F401
+from s2p_jax.agents import drqv2_core
+from s2p_jax.agents.drqv2_core import AgentSpec, AgentState, DrQV2Config, act, init  # noqa: F401
 
 LOC, INS = 0, 1
 
@@ -70,17 +70,17 @@ def strong_obs(spec: AgentSpec, rng, obs):
 
 
 def learn(state: AgentState, batch: replay_lib.Batch, k_tgt, k_act, step):
-    """`common.update`'s step after augmentation with SVEA's critic views; the
+    """`drqv2_core.update`'s step after augmentation with SVEA's critic views; the
     overlay key is derived, so k_tgt / k_act draw what S2P-DrQ-v2's do."""
     c = state.spec.config
     strong = strong_obs(state.spec, jax.random.fold_in(k_tgt, 1), batch.obs)
-    return common.learn(state, batch, k_tgt, k_act, step,
+    return drqv2_core.learn(state, batch, k_tgt, k_act, step,
                         views=(("weak", batch.obs, c.svea_alpha), ("strong", strong, c.svea_beta)))
 
 
 def update(state: AgentState, batch: replay_lib.Batch, rng, step):
-    return common.update(state, batch, rng, step, learn)
+    return drqv2_core.update(state, batch, rng, step, learn)
 
 
 def update_many(state: AgentState, replay: replay_lib.ReplayState, rng, step, num_updates: int):
-    return common.update_many(state, replay, rng, step, num_updates, learn)
+    return drqv2_core.update_many(state, replay, rng, step, num_updates, learn)
