@@ -43,6 +43,9 @@ from experiments import compile_cache, presets, validate
 from s2p_jax import checkpoint as ckpt_lib
 from s2p_jax import replay as replay_lib
 from s2p_jax import train as train_lib
+from s2p_jax.agents import drqv2, maple, s2p_drqv2, s2p_sac, svea
+from s2p_jax.agents.base import AgentModule
+from s2p_jax.agents.drqv2_core import DrQV2Config
 from s2p_jax.networks import CONV_IMPLS
 
 
@@ -52,21 +55,23 @@ from s2p_jax.networks import CONV_IMPLS
 class Method:
     """How a method maps onto an agent module and a primitive scheme."""
 
-    agent: str            # module with init / act / update_many / make_spec
+    agent: AgentModule    # the agent's module (s2p_jax.agents.base.AgentModule)
     scheme: str           # mjx_envs.wrappers scheme, unconstrained tasks
     force_scheme: str     # scheme under the force penalty (SPEC.md s3, s6)
 
     def make_spec(self, obs_shape, action_dims, agent_config):
         """The agent module's make_spec(obs_shape, *per-stream dims, config=...)."""
-        return importlib.import_module(self.agent).make_spec(tuple(obs_shape), *action_dims, config=agent_config)
+        return self.agent.make_spec(tuple(obs_shape), *action_dims, config=agent_config)
 
 
+# Method names as runs store them (config.json "method"), their agents imported here so a
+# reader finds every user of an agent module.
 METHODS = {
-    "s2p_drqv2": Method("s2p_jax.agents.s2p_drqv2", "s2p", "s2p_force"),
-    "drqv2": Method("s2p_jax.agents.drqv2", "drqv2", "drqv2_planned"),
-    "s2p_sac": Method("s2p_jax.agents.s2p_sac", "s2p", "s2p_force"),
-    "maple": Method("s2p_jax.agents.maple", "maple", "maple_force"),
-    "svea": Method("s2p_jax.agents.svea", "s2p_sim2real", "s2p_sim2real"),
+    "s2p_drqv2": Method(s2p_drqv2, "s2p", "s2p_force"),
+    "drqv2": Method(drqv2, "drqv2", "drqv2_planned"),
+    "s2p_sac": Method(s2p_sac, "s2p", "s2p_force"),
+    "maple": Method(maple, "maple", "maple_force"),
+    "svea": Method(svea, "s2p_sim2real", "s2p_sim2real"),
 }
 PLANNED_METHODS: tuple = ()   # SPEC.md s6: every method has landed; a planned one errors "not implemented yet"
 
@@ -259,7 +264,6 @@ def make_scheme(cfg: RunConfig):
 def agent_config(cfg: RunConfig):
     """The agent's config. The agents count agent steps; --stddev_schedule_unit=frames gives the
     schedule's 30000 in env frames as its duration in agent steps (30000 / frames per decision)."""
-    from s2p_jax.agents.drqv2_core import DrQV2Config
     init, final, duration = DrQV2Config.stddev_schedule
     if cfg.stddev_schedule_unit == "frames":
         duration = duration / make_scheme(cfg).env_steps_per_decision
@@ -275,8 +279,9 @@ def make_spec(cfg: RunConfig, scheme):
     return METHODS[cfg.method].make_spec(obs_shape, scheme.action_dims, agent_config(cfg))
 
 
-def agent_module(cfg: RunConfig):
-    return importlib.import_module(METHODS[cfg.method].agent)
+def agent_module(cfg: RunConfig) -> AgentModule:
+    """The agent module of the config's method."""
+    return METHODS[cfg.method].agent
 
 
 def chunk_iters(cfg: RunConfig, frames_per_decision: int) -> int:

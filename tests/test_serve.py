@@ -27,6 +27,7 @@ import pytest
 
 from experiments import run, serve
 from s2p_jax import checkpoint as ckpt_lib, train
+from s2p_jax.agents import s2p_drqv2
 from dir_snapshot import snapshot
 
 TINY = ["--preset=smoke", "--task=square", "--frames=160", "--log_every=40", "--warmup_frames=40",
@@ -107,10 +108,9 @@ def test_info(served):
 
 def test_act_equals_the_agents_deterministic_act(served):
     agent, b = restored_agent(served["run_dir"], 4)
-    module = __import__("s2p_jax.agents.s2p_drqv2", fromlist=["act"])
     x = frames(3)
     for s, name in enumerate(("location", "insertion")):
-        want = np.asarray(module.act(agent, x, s, jax.random.PRNGKey(7), 10_000, False))
+        want = np.asarray(s2p_drqv2.act(agent, x, s, jax.random.PRNGKey(7), 10_000, False))
         got = served["client"].act(x, name)
         assert got["action"].shape == want.shape == (3, b.spec.action_dims[s])
         np.testing.assert_allclose(got["action"], want, rtol=1e-6, atol=1e-6)
@@ -119,7 +119,7 @@ def test_act_equals_the_agents_deterministic_act(served):
         assert one["action"].shape == (b.spec.action_dims[s],) and one["batched"] is False
         np.testing.assert_allclose(one["action"], want[1], rtol=1e-6, atol=1e-6)
         # the noisy training action is not what is served
-        noisy = np.asarray(module.act(agent, x, s, jax.random.PRNGKey(7), 10_000, True))
+        noisy = np.asarray(s2p_drqv2.act(agent, x, s, jax.random.PRNGKey(7), 10_000, True))
         assert not np.allclose(noisy, want)
 
 
@@ -127,10 +127,9 @@ def test_step_selects_the_checkpoint(served):
     agent2, _ = restored_agent(served["run_dir"], 2)
     p2 = serve.load_policy(served["run_dir"], step=2)
     assert p2.info()["checkpoint"]["step"] == 2
-    module = __import__("s2p_jax.agents.s2p_drqv2", fromlist=["act"])
     x = frames(2, seed=1)
     a2 = p2.act(x, "location")["action"]
-    np.testing.assert_allclose(a2, module.act(agent2, x, 0, jax.random.PRNGKey(0), 0, False), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(a2, s2p_drqv2.act(agent2, x, 0, jax.random.PRNGKey(0), 0, False), rtol=1e-6, atol=1e-6)
     a4 = served["policy"].act(x, "location")["action"]
     assert np.abs(a2 - a4).max() > 1e-6                # 80 updates apart: a different policy
 

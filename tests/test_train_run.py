@@ -139,11 +139,20 @@ def test_complete_dist_flag_reaches_the_env_reward(tmp_path):
 
 
 def test_every_method_is_implemented(tmp_path):
-    """SPEC.md s6's methods have all landed: none errors "not implemented yet"."""
+    """SPEC.md s6's methods have all landed: none errors "not implemented yet"; each names an
+    agent module with the AgentModule functions, and every agent module has a method."""
+    import importlib
+    import pkgutil
+    import s2p_jax.agents
+    from s2p_jax.agents.base import AgentModule
     assert not run.PLANNED_METHODS
     for m in run.METHODS:
         cfg, _ = run.resolve(TINY + [f"--method={m}", f"--logdir={tmp_path}/{m}"])
         assert cfg.method == m
+        assert isinstance(training.agent_module(cfg), AgentModule), m
+    agents = {info.name for info in pkgutil.iter_modules(s2p_jax.agents.__path__)
+              if hasattr(importlib.import_module(f"s2p_jax.agents.{info.name}"), "make_spec")}
+    assert agents == {m.agent.__name__.rsplit(".", 1)[1] for m in run.METHODS.values()}
 
 
 def test_bad_flag_cli_has_no_traceback(tmp_path):
