@@ -22,7 +22,7 @@ BENCHES = {"env": "control steps/s of the batched env (physics, no rendering)",
            "train": "end-to-end training throughput and its split"}
 
 
-def _parser() -> validate.Parser:
+def build_parser() -> validate.Parser:
     p = validate.Parser(prog="python -m experiments.bench", description=__doc__.split("\n")[0],
                         epilog="benchmarks:\n" + "\n".join(f"  {k:8s} {v}" for k, v in BENCHES.items())
                                + "\n\n`python -m experiments.bench NAME --help` lists NAME's flags.")
@@ -34,7 +34,7 @@ def _parser() -> validate.Parser:
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in BENCHES:
-        _parser().parse_args(argv)          # --help (exit 0), or a one-line error naming the benchmarks
+        build_parser().parse_args(argv)          # --help (exit 0), or a one-line error naming the benchmarks
         raise validate.UsageError(f"unknown benchmark {argv[0]!r}; allowed: {', '.join(BENCHES)}")
     try:
         module = importlib.import_module(f"experiments.bench_{argv[0]}")

@@ -50,7 +50,7 @@ def bench(task: str, num_envs: int, steps: int, **env_overrides) -> dict:
 GPU_NUM_ENVS, CPU_NUM_ENVS = [64, 1024, 4096], [16, 64]
 
 
-def _parser():
+def build_parser():
     p = validate.Parser(prog="python -m experiments.bench env", description=__doc__)
     validate.backend_sized(p, "num_envs", GPU_NUM_ENVS, CPU_NUM_ENVS, "batch sizes timed, space-separated",
                            type=int, nargs="+")
@@ -65,7 +65,7 @@ def _parser():
 
 
 def main(argv=None):
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     validate.task(args.task)
     args.num_envs = validate.by_backend(args.num_envs, GPU_NUM_ENVS, CPU_NUM_ENVS, "num_envs")
     print(f"# bench env  {datetime.date.today()}  device={jax.devices()[0].device_kind}  task={args.task} "

@@ -154,7 +154,7 @@ def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, preci
                 compile_s=compile_s, finite=bool(np.isfinite(np.asarray(m["critic_loss"])).all()))
 
 
-def _parser():
+def build_parser():
     p = validate.Parser(prog="python -m experiments.bench learner", description=__doc__)
     p.add_argument("--agents", default="s2p,drqv2", help=f"comma list of {', '.join(AGENTS)}")
     p.add_argument("--conv_dtype", default="float32", help="comma list: float32,bfloat16")
@@ -188,7 +188,7 @@ def _parser():
 
 
 def main(argv=None):
-    p = _parser()
+    p = build_parser()
     a = p.parse_args(argv)
     if a.quick:
         a.updates, a.repeats = 2, 1

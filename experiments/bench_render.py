@@ -54,7 +54,7 @@ def make_batch(model, tables, n: int, seed: int = 0):
 GPU_NUM_ENVS, CPU_NUM_ENVS = [64, 1024, 4096], [8, 64]
 
 
-def _parser():
+def build_parser():
     ap = validate.Parser(prog="python -m experiments.bench render", description=__doc__)
     validate.backend_sized(ap, "num_envs", GPU_NUM_ENVS, CPU_NUM_ENVS, "batch sizes timed, space-separated",
                            type=int, nargs="+")
@@ -69,7 +69,7 @@ def _parser():
 
 
 def main(argv=None):
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     args.num_envs = validate.by_backend(args.num_envs, GPU_NUM_ENVS, CPU_NUM_ENVS, "num_envs")
     if args.quick:
         args.num_envs, args.reps = [8, 64], 2

@@ -34,7 +34,7 @@ def _time(fn, *args, repeats: int):
     return (time.perf_counter() - t0) / repeats
 
 
-def _parser():
+def build_parser():
     p = validate.Parser(prog="python -m experiments.bench train", description=__doc__)
     p.add_argument("--preset", default="default", help="base config (default = the paper's)")
     p.add_argument("--task", default="trapezoid", help="peg/hole task")
@@ -57,7 +57,7 @@ def _parser():
 
 
 def main(argv=None):
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     validate.preset(args.preset, presets.PRESETS)
     values = presets.resolve(args.preset)
     for k in ("task", "method", "num_envs", "num_seeds", "utd", "batch_size", "image_size",

@@ -74,7 +74,7 @@ def probe(task: str, offsets_mm, yaw_deg: float, push_steps: int, recentre_steps
     return {name: (after_push, rec) for (name, _), rec in zip(RECENTRE_MODES, after_recentre)}
 
 
-def _parser():
+def build_parser():
     p = validate.Parser(prog="python -m experiments.insertion_probe", description=__doc__)
     validate.tasks_flag(p, ["trapezoid", "x_shape"])
     p.add_argument("--offsets_mm", type=float, nargs="+", default=[0.0, 0.5, 0.9, 1.1, 1.5, 2.5, 4.0],
@@ -88,7 +88,7 @@ def _parser():
 
 
 def main(argv=None):
-    p = _parser()
+    p = build_parser()
     args = p.parse_args(argv)
     if args.directions < 1 or min(args.push_steps, args.recentre_steps) < 1:
         p.error(f"--directions={args.directions}, --push_steps={args.push_steps} and "

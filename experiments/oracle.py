@@ -58,7 +58,7 @@ def evaluate(task: str, episodes: int, num_envs: int, scheme_name: str = "s2p", 
             "mean_length": float(lengths.mean()), "blowups": int(blowups.sum())}
 
 
-def _parser():
+def build_parser():
     p = validate.Parser(prog="python -m experiments.oracle", description=__doc__)
     validate.tasks_flag(p, ["trapezoid"], extra=("all",))
     p.add_argument("--episodes", type=int, default=100, help="episodes per task")
@@ -69,7 +69,7 @@ def _parser():
 
 
 def main(argv=None):
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     tasks = validate.expand_tasks(args.tasks)
     validate.positive_int("episodes", args.episodes)
     validate.num_envs(args.num_envs)

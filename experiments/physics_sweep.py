@@ -56,7 +56,7 @@ GPU_EPISODES, CPU_EPISODES = 128, 16
 GPU_NUM_ENVS, CPU_NUM_ENVS = 4096, 64
 
 
-def _parser():
+def build_parser():
     p = validate.Parser(prog="python -m experiments.physics_sweep", description=__doc__)
     validate.tasks_flag(p, ["x_shape", "rj45"])
     validate.backend_sized(p, "episodes", GPU_EPISODES, CPU_EPISODES, "scripted episodes per task and setting",
@@ -69,7 +69,7 @@ def _parser():
 
 
 def main(argv=None):
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     args.episodes = validate.positive_int("episodes", validate.by_backend(args.episodes, GPU_EPISODES, CPU_EPISODES,
                                                                           "episodes"))
     args.num_envs = validate.num_envs(validate.by_backend(args.num_envs, GPU_NUM_ENVS, CPU_NUM_ENVS, "num_envs"))

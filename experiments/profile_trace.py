@@ -68,11 +68,11 @@ def summarise(trace_dir: str, top: int = 30, group: bool = True) -> list[str]:
 
 
 def main(argv=None):
-    a = _parser().parse_args(argv)
+    a = build_parser().parse_args(argv)
     print("\n".join(summarise(a.trace_dir, a.top, a.group)))
 
 
-def _parser():
+def build_parser():
     from experiments import validate
     p = validate.Parser(prog="python -m experiments.profile_trace", description=__doc__.splitlines()[0])
     p.add_argument("trace_dir", help="a jax.profiler trace directory")

@@ -180,7 +180,7 @@ def _diff_image(seg_a, seg_b):
     return img
 
 
-def _parser():
+def build_parser():
     ap = validate.Parser(prog="python -m experiments.render_check", description=__doc__.splitlines()[0])
     validate.tasks_flag(ap, ["test"], help="peg/hole tasks, space-separated, or test (a small scene)",
                         extra=("test",))
@@ -197,7 +197,7 @@ def _parser():
 
 
 def main(argv=None):
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     from PIL import Image
 
     out = pathlib.Path(args.out)

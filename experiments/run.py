@@ -88,7 +88,7 @@ FLAGS: dict[str, tuple[Any, str]] = {
 DR_CURRICULUM_FLAGS = ("dr_start_frames", "dr_ramp_frames")
 
 
-def _parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     gpu, smoke = presets.resolve("default"), presets.resolve("smoke")
     p = validate.Parser(
         prog="python -m experiments.run",
@@ -123,7 +123,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def resolve(argv) -> tuple[RunConfig, argparse.Namespace]:
     """Parse and validate flags into a RunConfig; raises UsageError (one line) on bad input."""
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     explicit = {k: v for k, v in vars(args).items() if k in FLAGS and v is not None}
     if args.stop_after_chunks is not None:
         validate.positive_int("stop_after_chunks", args.stop_after_chunks)

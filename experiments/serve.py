@@ -665,7 +665,7 @@ def bench(policy: Policy, url: str, n: int = 100, batch: int = 1, seed: int = 0)
 
 # ------------------------------------------------------------------ CLI
 
-def _parser():
+def build_parser():
     from experiments import validate
     p = validate.Parser(prog="python -m experiments.serve",
                         description="Serve a run's frozen deterministic policy over HTTP "
@@ -739,7 +739,7 @@ def bind(args) -> PolicyServer:
 def main(argv=None) -> int:
     from experiments import validate
     try:
-        args = _parser().parse_args(sys.argv[1:] if argv is None else list(argv))
+        args = build_parser().parse_args(sys.argv[1:] if argv is None else list(argv))
         check_args(args)
         server = bind(args)
     except validate.UsageError as e:

@@ -484,7 +484,7 @@ def _scalar(x):
 TB_MODULES = ("tensorboardX", "torch.utils.tensorboard")
 
 
-def _tb_writer(path: str, log: Callable[[str], None] | None = None):
+def tb_writer(path: str, log: Callable[[str], None] | None = None):
     """A SummaryWriter from the first of TB_MODULES that is installed, else None (TensorBoard is
     optional: metrics.jsonl has every scalar). One installed but failing is logged, not fatal."""
     for mod in TB_MODULES:
@@ -794,7 +794,7 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
         dr = domain_randomization(cfg)
         if dr is not None:
             resolved["domain_randomization"] = dataclasses.asdict(dr)
-        tb = _tb_writer(os.path.join(run_dir, "tb"), log)
+        tb = tb_writer(os.path.join(run_dir, "tb"), log)
         resolved["derived"]["tensorboard"] = "tb/" if tb is not None else "unavailable (pip install '.[tb]')"
         if not resume:
             # before the compile: from here on the directory is a run that --resume continues

@@ -232,7 +232,7 @@ def test_gpu_runs_snapshot_packs_runs_still_going_and_finished_ones(tmp_path):
     (root / "launch.json").write_text(json.dumps({"commit": "abc", "device": "GPU", "date": "D",
                                                   "code_digest": "d", "compile_cache_files_at_start": 0,
                                                   "runs": runs}))
-    gpu_runs._write_rc(str(root), "done", 0, 42.0)
+    gpu_runs.write_rc(str(root), "done", 0, 42.0)
     out = tmp_path / "out"
     out.mkdir()
     gpu_runs.main(["--snapshot", str(root), str(out), "snap"])

@@ -108,7 +108,7 @@ def test_multi_task_clis_take_tasks_and_single_task_ones_task(capsys, monkeypatc
     for main in (run.main, serve.main, bench_env.main):
         text = _help(main, ["--help"], capsys, monkeypatch)
         assert "--task TASK" in text and "--tasks" not in text
-    p = oracle._parser()
+    p = oracle.build_parser()
     assert p.parse_args(["--tasks", "square", "all"]).tasks == ["square", "all"]
     assert p.parse_args(["--task=square,x_shape"]).tasks == ["square", "x_shape"]      # older commands
     with pytest.raises(validate.UsageError, match="unknown task 'hexagon'"):
@@ -163,15 +163,15 @@ def test_run_and_bench_take_the_same_boolean_spellings():
     """experiments.run keeps --x=true|false (README, results/*/run.json) beside --x / --no_x;
     bench train and bench learner take the same spellings (formerly on/off, default/on/off)."""
     from experiments import bench_learner, bench_train, run
-    p = run._parser()
+    p = run.build_parser()
     for argv, want in ((["--force_penalty"], True), (["--force_penalty=true"], True),
                        (["--no_force_penalty"], False), (["--force_penalty=false"], False), ([], None)):
         assert p.parse_args(argv).force_penalty is want, argv
     assert p.parse_args(["--no_progress"]).progress is False and p.parse_args([]).progress is True
-    t = bench_train._parser()
+    t = bench_train.build_parser()
     assert t.parse_args([]).augment_at_gather is None
     assert t.parse_args(["--augment_at_gather=false"]).augment_at_gather is False
-    lp = bench_learner._parser()
+    lp = bench_learner.build_parser()
     assert lp.parse_args([]).augment_at_gather is None
     assert lp.parse_args(["--augment_at_gather=false,true"]).augment_at_gather == [False, True]
     assert lp.parse_args(["--no_flops"]).flops is False

@@ -33,7 +33,7 @@ def read_scalars(directory: str) -> dict:
 
 def test_tb_writer_writes_the_float_metrics_as_scalars(tmp_path):
     pytest.importorskip("tensorboardX", reason="the .[tb] extra is not installed")
-    tb = training._tb_writer(str(tmp_path / "tb"), log=pytest.fail)
+    tb = training.tb_writer(str(tmp_path / "tb"), log=pytest.fail)
     assert type(tb).__module__.startswith("tensorboardX")
     training.tb_scalars(tb, LINES)
     tb.close()
@@ -46,7 +46,7 @@ def test_tb_writer_writes_the_float_metrics_as_scalars(tmp_path):
 def test_tb_writer_is_none_without_a_writer_package(tmp_path, monkeypatch):
     monkeypatch.setattr(training, "TB_MODULES", ("no_such_tb_writer", "no_such_pkg.utils.tensorboard"))
     logged = []
-    assert training._tb_writer(str(tmp_path / "tb"), log=logged.append) is None
+    assert training.tb_writer(str(tmp_path / "tb"), log=logged.append) is None
     assert logged == [] and not (tmp_path / "tb").exists()
 
 
@@ -59,6 +59,6 @@ def test_tb_writer_logs_an_installed_writer_that_fails(tmp_path, monkeypatch):
     monkeypatch.setattr(tensorboardX, "SummaryWriter", broken)
     monkeypatch.setattr(training, "TB_MODULES", ("tensorboardX",))
     logged = []
-    assert training._tb_writer(str(tmp_path / "tb"), log=logged.append) is None
+    assert training.tb_writer(str(tmp_path / "tb"), log=logged.append) is None
     assert logged == ["warning: tensorboardX is installed but its SummaryWriter failed (TypeError: "
                       "Descriptors cannot be created directly); no tb/ from it"]

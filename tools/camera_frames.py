@@ -26,7 +26,7 @@ HEIGHTS = (0.05, 0.02, 0.003)
 YAWS = (0.0, 0.05, 0.3)
 
 
-def _parser():
+def build_parser():
     p = validate.Parser(prog="python tools/camera_frames.py", description=__doc__.splitlines()[0])
     p.add_argument("--task", default="trapezoid", type=validate.task, help="peg/hole task")
     p.add_argument("--camera_mount", default=scene.DEFAULT_CAMERA_MOUNT,
@@ -36,7 +36,7 @@ def _parser():
 
 
 def main(argv=None):
-    a = _parser().parse_args(argv)
+    a = build_parser().parse_args(argv)
     env = env_lib.PegInHole(env_lib.EnvConfig(task=a.task, observation="pixels", image_size=96,
                                               camera_mount=a.camera_mount))
     offsets = jnp.array([[0.0, 0.0, h] for _ in YAWS for h in HEIGHTS])

@@ -160,7 +160,7 @@ def _floats(text):
     return tuple(float(v) for v in text.split(","))
 
 
-def _parser():
+def build_parser():
     p = validate.Parser(prog="python tools/camera_rim.py", description=__doc__.splitlines()[0])
     validate.tasks_flag(p, ["trapezoid"])
     p.add_argument("--mounts", default=",".join(scene.CAMERA_MOUNTS), help="comma list of camera mounts")
@@ -174,7 +174,7 @@ def _parser():
 
 
 def main(argv=None):
-    p = _parser()
+    p = build_parser()
     a = p.parse_args(argv)
     tasks = a.tasks
     mounts = a.mounts.split(",")

@@ -302,14 +302,14 @@ def main(argv=None):
     with open(os.path.join(a.root, "launch.json"), "w") as fh:
         json.dump(launch, fh, indent=1)
     walls = wait_all([(name, proc, t0) for name, proc, t0, _ in procs], a.timeout, a.grace,
-                     on_exit=lambda name, proc, wall: _write_rc(a.root, name, proc.returncode, wall))
+                     on_exit=lambda name, proc, wall: write_rc(a.root, name, proc.returncode, wall))
     for *_, log in procs:
         log.close()
     pack(os.path.join(a.out, f"{a.tag}.tar.gz"), launch,
          {name: (proc.returncode, walls[name]) for name, proc, _, _ in procs})
 
 
-def _write_rc(root: str, name: str, returncode: int, wall: float) -> None:
+def write_rc(root: str, name: str, returncode: int, wall: float) -> None:
     with open(os.path.join(root, name + ".rc"), "w") as fh:
         json.dump([returncode, wall], fh)
 

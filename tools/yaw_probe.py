@@ -56,7 +56,7 @@ def probe(env: PegInHole, yaw_rule: str, episodes: int, seed: int = 0):
     return jax.jit(jax.vmap(episode))(jax.random.split(jax.random.PRNGKey(seed), episodes))
 
 
-def _parser():
+def build_parser():
     p = validate.Parser(prog="python tools/yaw_probe.py", description=__doc__.splitlines()[0])
     p.add_argument("--task", default="trapezoid", type=validate.task, help="peg/hole task")
     p.add_argument("--episodes", type=int, default=32, help="episodes per yaw rule")
@@ -64,7 +64,7 @@ def _parser():
 
 
 def main(argv=None):
-    a = _parser().parse_args(argv)
+    a = build_parser().parse_args(argv)
     env = PegInHole(EnvConfig(task=a.task, observation="state"))
     print(f"task {a.task}, {a.episodes} episodes of {env.config.max_episode_steps} env steps, seed 0")
     for rule in YAW_RULES:
