@@ -20,15 +20,18 @@ run1() {  # run1 METHOD SEED TAG END: a 1-seed run on RUN_TASK with RUN_ARGS, st
     --timeout $(($4 - SECONDS)) --grace 25 -- \
     "--task=${RUN_TASK:-x_shape} --method=$1 --seed=$2 --eval_every=5000 ${RUN_ARGS:---reach_orientation_scale=2}"
 }
+paper_runs() {  # sets runs: issue 23's runs, PAPER_TASKS x PAPER_SEEDS x (S2P-DrQ-v2, DrQ-v2), the paper's reward
+  runs=()
+  for t in ${PAPER_TASKS:-x_shape v_shape trapezoid}; do for sd in ${PAPER_SEEDS:-0}; do for m in s2p_drqv2 drqv2; do
+    runs+=("--task=$t --method=$m --seed=$sd --frames=60000 --eval_every=5000 --eval_episodes=20")
+  done; done; done
+}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 for s in $sections; do
   case $s in
     paper)  # issue 23: the paper's reward, S2P-DrQ-v2 and DrQ-v2 on PAPER_TASKS x PAPER_SEEDS, all runs at once,
       # each stopped (checkpointed) at PAPER_UNTIL frames: breadth first; call again on the warm machine to go on
-      runs=()
-      for t in ${PAPER_TASKS:-x_shape v_shape trapezoid}; do for sd in ${PAPER_SEEDS:-0}; do for m in s2p_drqv2 drqv2; do
-        runs+=("--task=$t --method=$m --seed=$sd --frames=60000 --eval_every=5000 --eval_episodes=20")
-      done; done; done
+      paper_runs
       echo "== paper: ${#runs[@]} runs to ${PAPER_UNTIL:-30000} frames"
       python tools/gpu_runs.py --out "$out" --tag "paper_${PAPER_CALL:-1}" --commit "${COMMIT:-unknown}" \
         --root "$PWD/runs/device" --resume --until_frames "${PAPER_UNTIL:-30000}" \
@@ -40,10 +43,7 @@ for s in $sections; do
       # (the last call: PAPER_PACK_AT a little under the budget_left_s that the previous reply's lease gave)
       bg=/tmp/paper; mkdir -p "$bg"; call=$(( $(cat "$bg/.calls" 2>/dev/null || echo 0) + 1 )); echo $call > "$bg/.calls"
       if [ ! -e "$bg/gpu_runs.out" ]; then
-        runs=()
-        for t in ${PAPER_TASKS:-x_shape v_shape trapezoid}; do for sd in ${PAPER_SEEDS:-0}; do for m in s2p_drqv2 drqv2; do
-          runs+=("--task=$t --method=$m --seed=$sd --frames=60000 --eval_every=5000 --eval_episodes=20")
-        done; done; done
+        paper_runs
         python -c "import jax; jax.print_environment_info()" > "$bg/env_info.txt" 2>&1
         echo "== paperbg: starting ${#runs[@]} runs ($(date +%T))"
         setsid nohup python tools/gpu_runs.py --out "$bg" --tag paper_final --commit "${COMMIT:-unknown}" \
