@@ -429,12 +429,26 @@ def precompile(b: Built, cfg: RunConfig, log: Callable[[str], None] | None = Non
     keys = train_lib.seed_keys(cfg.seed, cfg.num_seeds)
     state = jax.eval_shape(b.init, keys)
     eval_keys = jax.eval_shape(lambda: train_lib.eval_keys(cfg.seed, cfg.num_seeds, 0))
-    lowered = {"init": b.init.lower(keys), "evaluate": b.evaluate.lower(state.seeds.agent, eval_keys),
-               "run_chunk": b.run_chunk.lower(state)}
+    lower = {"init": lambda: b.init.lower(keys), "evaluate": lambda: b.evaluate.lower(state.seeds.agent, eval_keys),
+             "run_chunk": lambda: b.run_chunk.lower(state)}
+    lowered, traced = {}, {}
+    for name, fn in lower.items():
+        t = time.time()
+        lowered[name] = fn()
+        traced[name] = time.time() - t
     with ThreadPoolExecutor(len(lowered)) as pool:
-        futures = {k: pool.submit(low.compile) for k, low in lowered.items()}
+        futures = {k: pool.submit(_timed_compile, low) for k, low in lowered.items()}
         _report_compile(futures, t0, log)
-        b.compiled.update({k: f.result() for k, f in futures.items()})
+        done = {k: f.result() for k, f in futures.items()}
+    b.compiled.update({k: exe for k, (exe, _) in done.items()})
+    log("  per program, trace / compile s (compiles overlap): " + ", ".join(
+        f"{k} {traced[k]:.1f} / {done[k][1]:.1f}" for k in lowered))
+
+
+def _timed_compile(lowered):
+    """(executable, seconds) of one XLA compile: which program dominates a cold start."""
+    t = time.time()
+    return lowered.compile(), time.time() - t
 
 
 # Cold compile of the three programs, measured: the README's CPU command on 2 cores

@@ -41,6 +41,7 @@ for s in $sections; do
       # each call sleeps to PAPER_PACK_AT s, then packs what the runs have written (OUT/paper_<call>.tar.gz);
       # PAPER_STOP=1 sends SIGTERM (each run checkpoints after its chunk) and packs their final state
       # (the last call: PAPER_PACK_AT a little under the budget_left_s that the previous reply's lease gave)
+      # PAPER_WITH="sections": run once, right after the runs start, while they compile
       bg=/tmp/paper; mkdir -p "$bg"; call=$(( $(cat "$bg/.calls" 2>/dev/null || echo 0) + 1 )); echo $call > "$bg/.calls"
       if [ ! -e "$bg/gpu_runs.out" ]; then
         paper_runs
@@ -50,6 +51,8 @@ for s in $sections; do
           --root "$bg/runs" --timeout 3000 --grace 120 -- "${runs[@]}" > "$bg/gpu_runs.out" 2>&1 < /dev/null &
         setsid nohup bash -c "while :; do nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used \
           --format=csv,noheader >> $bg/gpu_util.csv; sleep 10; done" > /dev/null 2>&1 < /dev/null &
+        # PAPER_WITH: sections run in the runs' compile window (GPU idle, about 170 s), e.g. cmdbuf
+        [ -n "${PAPER_WITH:-}" ] && bash tools/gpu_session.sh $PAPER_WITH 2>&1 | tee "$out/paper_with.txt"
       fi
       if [ "${PAPER_STOP:-0}" = 1 ]; then
         sleep $(( ${PAPER_PACK_AT:-400} - SECONDS > 0 ? ${PAPER_PACK_AT:-400} - SECONDS : 0 ))
@@ -63,12 +66,12 @@ for s in $sections; do
       fi
       cp "$bg/gpu_util.csv" "$bg/gpu_runs.out" "$bg/env_info.txt" "$out/" 2>/dev/null; tail -3 "$bg/gpu_util.csv" ;;
     cmdbuf)  # issue 24: S2P update (128 per scan, the loop's count) under XLA's command-buffer settings
-      for f in "" "--xla_gpu_enable_command_buffer=" \
+      i=0; for f in "" "--xla_gpu_enable_command_buffer=" \
                "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"; do
-        echo "== learner, XLA_FLAGS='$f' ($(date +%T))"
+        i=$((i + 1)); echo "== learner, XLA_FLAGS='$f' ($(date +%T))"
         XLA_FLAGS="$f" XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 150 python -m experiments.bench learner \
-          --agents s2p --updates 128 --no_flops 2>&1 | grep -v warp | tail -4
-      done ;;
+          --agents s2p --updates 128 --no_flops 2>&1 | grep -v warp | tee "$out/cmdbuf_$i.txt" | tail -4
+      done; echo "== cmdbuf done ($(date +%T))" ;;
     oracle)
       echo "== oracle (scripted policy, s2p scheme, 100 episodes per task)"
       for t in square rectangle horizontal vertical triangle trapezoid rhombus x_shape v_shape rj45; do
