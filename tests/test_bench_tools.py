@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import bench_learner, profile_trace
+from experiments.bench import learner as bench_learner, profile_trace
 from s2p_jax import replay as R
 from s2p_jax.agents import drqv2_core
 
@@ -175,7 +175,7 @@ def test_seed_mode_picks_the_fastest_float32_row_for_the_seed_count(tmp_path):
 
 def test_bench_train_loop_only_reports_throughput_and_a_60k_projection(capsys):
     """The seed-scaling benchmark (issue 5) runs on CPU at smoke size and prints its projection."""
-    from experiments import bench_train
+    from experiments.bench import train as bench_train
     out = bench_train.main(["--preset=smoke", "--task=square", "--num_envs=2", "--chunk_iters=2",
                             "--repeats=1", "--loop_only"])
     printed = capsys.readouterr().out

@@ -1,9 +1,9 @@
 """Every CLI's --help exits 0 and shows every option's default; the one boolean style.
 
 In-process: each CLI's `main(["--help"])` (argparse exits before anything runs),
-stdout captured. The CLIs: experiments.{run, oracle, plot, serve, bench (and
-each benchmark), physics_sweep, insertion_probe, render_check, profile_trace}
-and the tools/*.py with flags.
+stdout captured. The CLIs: experiments.{run, oracle, plot, serve}, experiments.bench
+(and each benchmark, profile_trace), experiments.probes.{physics_sweep,
+insertion_probe, render_check} and the tools/*.py with flags.
 """
 from __future__ import annotations
 
@@ -17,8 +17,9 @@ import pytest
 from experiments import validate
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-MODULES = ["run", "oracle", "plot", "serve", "physics_sweep", "insertion_probe", "render_check",
-           "profile_trace", "bench_env", "bench_render", "bench_learner", "bench_train"]
+MODULES = ["run", "oracle", "plot", "serve", "probes.physics_sweep", "probes.insertion_probe",
+           "probes.render_check", "bench.profile_trace", "bench.env", "bench.render", "bench.learner",
+           "bench.train"]
 TOOLS = ["camera_frames", "camera_rim", "gpu_runs", "yaw_probe"]
 BENCHES = ["env", "render", "learner", "train"]
 
@@ -101,7 +102,9 @@ def test_the_default_check_can_fail():
 
 def test_multi_task_clis_take_tasks_and_single_task_ones_task(capsys, monkeypatch):
     """--tasks where several tasks are allowed, --task where exactly one (docs/training.md)."""
-    from experiments import bench_env, oracle, physics_sweep, run, serve
+    from experiments import oracle, run, serve
+    from experiments.bench import env as bench_env
+    from experiments.probes import physics_sweep
     for main in (oracle.main, physics_sweep.main):
         text = _help(main, ["--help"], capsys, monkeypatch)
         assert "--tasks TASK [TASK ...]" in text and "--task " not in text, text
@@ -162,7 +165,8 @@ def test_bool_flag_rejects_other_values_in_one_line(argv, message):
 def test_run_and_bench_take_the_same_boolean_spellings():
     """experiments.run keeps --x=true|false (README, results/*/run.json) beside --x / --no_x;
     bench train and bench learner take the same spellings (formerly on/off, default/on/off)."""
-    from experiments import bench_learner, bench_train, run
+    from experiments import run
+    from experiments.bench import learner as bench_learner, train as bench_train
     p = run.build_parser()
     for argv, want in ((["--force_penalty"], True), (["--force_penalty=true"], True),
                        (["--no_force_penalty"], False), (["--force_penalty=false"], False), ([], None)):

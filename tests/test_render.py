@@ -12,7 +12,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from experiments import render_check as rc  # noqa: E402
+from experiments.probes import render_check as rc  # noqa: E402
 from mjx_envs import render as R  # noqa: E402
 
 SIZE = 48
@@ -202,7 +202,7 @@ def test_random_params_vmap_per_env():
 
 
 def test_render_inside_scan_and_bench_smoke():
-    from experiments import bench_render
+    from experiments.bench import render as bench_render
     model, tables = _scene(shadows=True)
     x = _inputs(model)
     p0 = R.default_render_params(tables)

@@ -157,7 +157,7 @@ for s in $sections; do
         read m i < <(python tools/seed_mode.py $n "$PWD"/runs/device/seed_modes_*.json)
         timeout $((${SEEDS_END:-590} - SECONDS)) python -m experiments.bench train --task=trapezoid --num_envs=64 \
           --num_seeds=$n --seed_updates=$m --conv_impl=$i --loop_only --chunk_iters 5 --repeats 2 ${SEEDS_ARGS:-} 2>&1 | grep -v warp; done ;;
-    sweep) echo "== physics sweep"; timeout 400 python -m experiments.physics_sweep --tasks x_shape rj45 \
+    sweep) echo "== physics sweep"; timeout 400 python -m experiments.probes.physics_sweep --tasks x_shape rj45 \
       --episodes 128 --num_envs 4096 2>&1 | grep -v warp ;;
   esac
 done

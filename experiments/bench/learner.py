@@ -26,7 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import profile_trace, validate
+from experiments import validate
+from experiments.bench import profile_trace
 from s2p_jax import replay as R, train
 from s2p_jax.agents import drqv2, drqv2_core, maple, s2p_drqv2, s2p_sac, svea
 

@@ -1,8 +1,9 @@
 """Throughput benchmarks: `python -m experiments.bench {env,render,learner,train} [flags]`.
 
-Each sub-benchmark is its own module (experiments.bench_env, bench_render,
-bench_learner, bench_train); flags after the name go to it
-(`python -m experiments.bench env --help`). Numbers go to docs/benchmarks.md
+Each sub-benchmark is its own module of this package (experiments.bench.env,
+.render, .learner, .train); flags after the name go to it
+(`python -m experiments.bench env --help`). `experiments.bench.profile_trace`
+summarises a `--profile` trace. Numbers go to docs/benchmarks.md
 with device, date, command and config.
 """
 from __future__ import annotations
@@ -37,11 +38,7 @@ def main(argv=None):
         build_parser().parse_args(argv)          # --help (exit 0), or a one-line error naming the benchmarks
         raise validate.UsageError(f"unknown benchmark {argv[0]!r}; allowed: {', '.join(BENCHES)}")
     try:
-        module = importlib.import_module(f"experiments.bench_{argv[0]}")
+        module = importlib.import_module(f"experiments.bench.{argv[0]}")
     except ModuleNotFoundError as e:
         raise SystemExit(f"error: benchmark {argv[0]!r} is not available yet ({e.name})") from None
     return module.main(argv[1:])
-
-
-if __name__ == "__main__":
-    main()

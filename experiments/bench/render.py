@@ -18,7 +18,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from experiments import render_check as rc, validate  # noqa: E402
+from experiments import validate  # noqa: E402
+from experiments.probes import render_check as rc  # noqa: E402
 from mjx_envs import render as R  # noqa: E402
 
 

@@ -1,6 +1,6 @@
 """Where the device time goes: summarise a `jax.profiler` trace.
 
-    python -m experiments.profile_trace TRACE_DIR [--top 30]
+    python -m experiments.bench.profile_trace TRACE_DIR [--top 30]
 
 Reads the newest `*.trace.json.gz` under TRACE_DIR (what
 `jax.profiler.trace(TRACE_DIR)` writes) and prints, for every device
@@ -74,7 +74,7 @@ def main(argv=None):
 
 def build_parser():
     from experiments import validate
-    p = validate.Parser(prog="python -m experiments.profile_trace", description=__doc__.splitlines()[0])
+    p = validate.Parser(prog="python -m experiments.bench.profile_trace", description=__doc__.splitlines()[0])
     p.add_argument("trace_dir", help="a jax.profiler trace directory")
     p.add_argument("--top", type=int, default=30, help="events listed per program")
     validate.bool_flag(p, "group", default=True,

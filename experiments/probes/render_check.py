@@ -1,6 +1,6 @@
 """Compare our JAX renderer with MuJoCo's OpenGL renderer on random states.
 
-python -m experiments.render_check --task=square --out=/tmp/rc [--num_states=20]
+python -m experiments.probes.render_check --task=square --out=/tmp/rc [--num_states=20]
 (--task=test uses the small built-in test scene.) Needs MUJOCO_GL=osmesa
 (set here if unset) and Debian's libosmesa6. Writes ours | mujoco | seg-diff
 PNGs and prints segmentation agreement and mean abs RGB difference.
@@ -181,7 +181,7 @@ def _diff_image(seg_a, seg_b):
 
 
 def build_parser():
-    ap = validate.Parser(prog="python -m experiments.render_check", description=__doc__.splitlines()[0])
+    ap = validate.Parser(prog="python -m experiments.probes.render_check", description=__doc__.splitlines()[0])
     validate.tasks_flag(ap, ["test"], help="peg/hole tasks, space-separated, or test (a small scene)",
                         extra=("test",))
     ap.add_argument("--out", default="/tmp/render_check", help="directory of the comparison PNGs")

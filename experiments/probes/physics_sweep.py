@@ -1,6 +1,6 @@
 """Choose timestep / substeps / solver iterations by measurement.
 
-    python -m experiments.physics_sweep --tasks x_shape rj45 --episodes 128
+    python -m experiments.probes.physics_sweep --tasks x_shape rj45 --episodes 128
 
 For each physics setting (same 40 ms control period): scripted-policy success
 and mean episode length, the deepest contact penetration and any blow-ups
@@ -16,7 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import bench_env, validate
+from experiments import validate
+from experiments.bench import env as bench_env
 from mjx_envs import env as env_lib, scripted, wrappers
 
 SETTINGS = (  # (timestep, substeps, iterations, ls_iterations)
@@ -57,7 +58,7 @@ GPU_NUM_ENVS, CPU_NUM_ENVS = 4096, 64
 
 
 def build_parser():
-    p = validate.Parser(prog="python -m experiments.physics_sweep", description=__doc__)
+    p = validate.Parser(prog="python -m experiments.probes.physics_sweep", description=__doc__)
     validate.tasks_flag(p, ["x_shape", "rj45"])
     validate.backend_sized(p, "episodes", GPU_EPISODES, CPU_EPISODES, "scripted episodes per task and setting",
                            type=int)

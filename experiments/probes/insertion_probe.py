@@ -1,6 +1,6 @@
 """Can a peg that is in the hole but off-centre still complete? (issue 6, the hole phase)
 
-    python -m experiments.insertion_probe --tasks trapezoid x_shape
+    python -m experiments.probes.insertion_probe --tasks trapezoid x_shape
 
 Every learning run went through evals that end in the insertion stage without
 completing (docs/learning.md). Completion needs the tip within eps_f = 1 mm of
@@ -75,7 +75,7 @@ def probe(task: str, offsets_mm, yaw_deg: float, push_steps: int, recentre_steps
 
 
 def build_parser():
-    p = validate.Parser(prog="python -m experiments.insertion_probe", description=__doc__)
+    p = validate.Parser(prog="python -m experiments.probes.insertion_probe", description=__doc__)
     validate.tasks_flag(p, ["trapezoid", "x_shape"])
     p.add_argument("--offsets_mm", type=float, nargs="+", default=[0.0, 0.5, 0.9, 1.1, 1.5, 2.5, 4.0],
                    help="start offset radii from the hole's centre in mm, space-separated")
