@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import mjx_envs  # noqa: F401  (XLA flags before jax)
 
-import dataclasses
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import presets, training, validate
+from experiments import config, training, validate
 from s2p_jax import train
 
 
@@ -58,19 +57,14 @@ def build_parser():
 
 def main(argv=None):
     args = build_parser().parse_args(argv)
-    validate.preset(args.preset, presets.PRESETS)
-    values = presets.resolve(args.preset)
-    for k in ("task", "method", "num_envs", "num_seeds", "utd", "batch_size", "image_size",
-              "conv_impl", "augment_at_gather", "seed_updates"):
-        if getattr(args, k) is not None:
-            values[k] = getattr(args, k)
-    values = training.resolve_seed_updates(values)
-    cfg = training.RunConfig(preset=args.preset, **{k: v for k, v in values.items() if k in training.FIELDS})
+    cfg = config.make(args.preset, {k: getattr(args, k) for k in (
+        "task", "method", "num_envs", "num_seeds", "utd", "batch_size", "image_size", "conv_impl",
+        "augment_at_gather", "seed_updates") if getattr(args, k) is not None})
     scheme = training.make_scheme(cfg)
     fpd = scheme.env_steps_per_decision
     # one chunk of chunk_iters vector steps; updates from the (nstep + 2)-th step on
-    cfg = dataclasses.replace(cfg, warmup_frames=0, log_every=args.chunk_iters * cfg.num_envs * fpd,
-                              frames=4 * args.chunk_iters * cfg.num_envs * fpd, logdir="/tmp/unused")
+    cfg = cfg.replace(warmup_frames=0, log_every=args.chunk_iters * cfg.num_envs * fpd,
+                      frames=4 * args.chunk_iters * cfg.num_envs * fpd, logdir="/tmp/unused")
     training.validate_config(cfg)
     b = training.build(cfg)
     print(f"device {jax.devices()[0]}, {cfg.task}/{cfg.method}, {cfg.num_envs} envs x {cfg.num_seeds} seeds, "
@@ -92,7 +86,7 @@ def main(argv=None):
     jax.block_until_ready(st)
     loop = (time.perf_counter() - t0) / args.repeats / args.chunk_iters
     frames = cfg.num_envs * fpd * cfg.num_seeds
-    steps_60k = -(-presets.DEFAULT["frames"] // (cfg.num_envs * fpd))
+    steps_60k = -(-config.RunConfig().train.frames // (cfg.num_envs * fpd))
     print(f"\ninit {t_init:.1f} s, first chunk (compile + run) {t_first:.1f} s")
     print(f"full loop: {loop * 1e3:.2f} ms per vector step = {frames / loop:,.0f} env frames/s "
           f"({frames} frames per vector step)")

@@ -20,7 +20,7 @@ import sys
 
 import numpy as np
 
-from experiments import presets, validate
+from experiments import validate
 
 LABELS = {"s2p_drqv2": "S2P-DrQ-v2", "drqv2": "DrQ-v2", "s2p_sac": "S2P-SAC", "maple": "MAPLE",
           "svea": "S2P-SVEA"}
@@ -44,7 +44,8 @@ BOOTSTRAP_SEED = 0
 def mid_training(last_frames: float) -> float:
     """Where the gray line goes: half the paper's 60K budget (30K, where it quotes its gaps),
     also for runs cut at 30K; half the data for runs shorter than that (smoke runs)."""
-    half = presets.DEFAULT["frames"] / 2
+    from experiments import config
+    half = config.RunConfig().train.frames / 2
     return half if last_frames >= half else last_frames / 2
 
 
@@ -92,6 +93,9 @@ def read_config(run_dir: str) -> dict:
     try:
         with open(path) as fh:
             cfg = json.load(fh)["run"]
+        if isinstance(cfg, dict):
+            from experiments import config
+            cfg = config.flat_view(cfg)     # the tree, or an older run's flat "run"
         if not isinstance(cfg, dict) or not isinstance(cfg.get("task"), str) or not isinstance(cfg.get("method"), str):
             raise ValueError("no run.task / run.method")
     except FileNotFoundError:
@@ -121,7 +125,7 @@ def method_label(cfg: dict) -> str:
     return label
 
 
-# Config fields that depart from the paper when not at its value, presets.DEFAULT
+# Config fields that depart from the paper when not at its value (experiments.config's defaults)
 # (docs/learning.md, docs/training.md): field -> label.
 DEVIATIONS = {"reach_orientation_scale": lambda k: f"orient. shaping k={k:g}",
               "complete_dist_mm": lambda mm: f"eps_f={mm:g} mm",
@@ -129,7 +133,9 @@ DEVIATIONS = {"reach_orientation_scale": lambda k: f"orient. shaping k={k:g}",
 
 
 def _deviates(cfg: dict, key: str) -> bool:
-    return cfg.get(key, presets.DEFAULT[key]) != presets.DEFAULT[key]
+    from experiments import config
+    default = config.defaults()[config.ALIASES[key]]
+    return cfg.get(key, default) != default
 
 
 def deviates(cfg: dict) -> bool:

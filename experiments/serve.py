@@ -239,21 +239,18 @@ def _read_config(run_dir: str) -> dict:
         raise CheckpointError(f"{run_dir} is not a run directory (missing config.json)")
     try:
         with open(path) as fh:
-            saved = json.load(fh)["run"]
+            saved = json.load(fh)
+        saved["run"]
     except (ValueError, KeyError, TypeError) as e:
         raise CheckpointError(f"{path} is unreadable ({type(e).__name__}: {e})") from None
-    if not isinstance(saved, dict):
-        raise CheckpointError(f"{path} is unreadable (its 'run' is a {type(saved).__name__}, not an object)")
-    from experiments import training
-    return training.saved_run_defaults(saved)   # older runs' fields, as experiments.training.load_config
+    return saved
 
 
 def _run_config(saved: dict, path: str):
     from experiments import training
-    try:
-        cfg = training.RunConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in saved.items()
-                                    if k in training.FIELDS})
-    except TypeError as e:
+    try:   # the nested tree, or the flat "run" of older runs (as experiments.training.load_config)
+        cfg = training.from_json(saved["run"], saved.get("agent"))
+    except (TypeError, AttributeError) as e:
         raise CheckpointError(f"{path} is unreadable ({e})") from None
     if cfg.method not in training.METHODS:
         raise CheckpointError(f"method {cfg.method!r} of {path} cannot be served; supported: "
@@ -311,15 +308,14 @@ def untrained_policy(method: str = "s2p_drqv2", task: str = "square", preset: st
     """A freshly initialised (untrained) policy of `preset`'s network and image size: the
     same program as a trained run of that config, for client plumbing and latency. No
     MJX env is built (the command mapping needs only the scheme and the env config)."""
-    from experiments import presets, training
+    from experiments import config, training
     from mjx_envs import env as env_lib, wrappers
-    values = training.resolve_seed_updates(presets.resolve(preset))
-    values.update(method=method, task=task, force_penalty=force_penalty, action_repeat=action_repeat, seed=seed)
+    values = dict(method=method, task=task, force_penalty=force_penalty, action_repeat=action_repeat, seed=seed)
     if image_size is not None:
         values["image_size"] = image_size
     if method not in training.METHODS:
         raise ValueError(f"unknown method {method!r}; allowed: {', '.join(training.METHODS)}")
-    cfg = training.RunConfig(preset=preset, **{k: v for k, v in values.items() if k in training.FIELDS})
+    cfg = config.make(preset, values)
     scheme = training.make_scheme(cfg)
     spec = training.make_spec(cfg, scheme)
     module = training.agent_module(cfg)

@@ -24,14 +24,11 @@ from __future__ import annotations
 import mjx_envs  # noqa: F401  (XLA flags before jax)
 
 import dataclasses
-import fcntl
-import importlib
 import json
 import math
 import os
 import shutil
 import signal
-import sys
 import time
 from typing import Any, Callable
 
@@ -39,214 +36,58 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import compile_cache, presets, validate
+from experiments import compile_cache, validate
+from experiments import config as config_lib
+from experiments.config import (FIELDS, STDDEV_SCHEDULE_UNITS, RunConfig, from_json, load_config,  # noqa: F401
+                                resolve_seed_updates, saved_run_defaults)
+from experiments.methods import METHODS, PLANNED_METHODS, Method  # noqa: F401
+# the run directory's files, as experiments.training has always exposed them
+from experiments.rundir import (LOCK_NAME, TB_MODULES, RunDirLock, checkpoint_meta, checkpoint_steps,  # noqa: F401
+                                is_empty_run_dir, read_metrics, stderr_log, tb_scalars, tb_writer,
+                                truncate_lines, write_gif, write_json_atomic)
 from s2p_jax import checkpoint as ckpt_lib
 from s2p_jax import replay as replay_lib
 from s2p_jax import train as train_lib
-from s2p_jax.agents import drqv2, maple, s2p_drqv2, s2p_sac, svea
 from s2p_jax.agents.base import AgentModule
 from s2p_jax.agents.drqv2_core import DrQV2Config
-from s2p_jax.networks import CONV_IMPLS
-
-
-# ------------------------------------------------------------------ methods
-
-@dataclasses.dataclass(frozen=True)
-class Method:
-    """How a method maps onto an agent module and a primitive scheme."""
-
-    agent: AgentModule    # the agent's module (s2p_jax.agents.base.AgentModule)
-    scheme: str           # mjx_envs.wrappers scheme, unconstrained tasks
-    force_scheme: str     # scheme under the force penalty (SPEC.md s3, s6)
-
-    def make_spec(self, obs_shape, action_dims, agent_config):
-        """The agent module's make_spec(obs_shape, *per-stream dims, config=...)."""
-        return self.agent.make_spec(tuple(obs_shape), *action_dims, config=agent_config)
-
-
-# Method names as runs store them (config.json "method"), their agents imported here so a
-# reader finds every user of an agent module.
-METHODS = {
-    "s2p_drqv2": Method(s2p_drqv2, "s2p", "s2p_force"),
-    "drqv2": Method(drqv2, "drqv2", "drqv2_planned"),
-    "s2p_sac": Method(s2p_sac, "s2p", "s2p_force"),
-    "maple": Method(maple, "maple", "maple_force"),
-    "svea": Method(svea, "s2p_sim2real", "s2p_sim2real"),
-}
-PLANNED_METHODS: tuple = ()   # SPEC.md s6: every method has landed; a planned one errors "not implemented yet"
 
 
 # ------------------------------------------------------------------ config
 
-@dataclasses.dataclass(frozen=True)
-class RunConfig:
-    preset: str
-    task: str = "trapezoid"
-    method: str = "s2p_drqv2"
-    seed: int = 0
-    num_seeds: int = 1
-    num_envs: int = 64
-    frames: int = 60_000
-    utd: int = 2
-    batch_size: int = 256
-    force_penalty: bool = False
-    terminal_on_success: bool = False
-    reach_orientation_scale: float = 0.0
-    complete_dist_mm: float = 1.0
-    action_repeat: int | None = None
-    eval_every: int = 2_500
-    eval_episodes: int = 10
-    checkpoint_every: int = 10_000
-    log_every: int = 2_560
-    warmup_frames: int = 4_000
-    num_expl_steps: int = 2_000
-    stddev_schedule_unit: str = "decisions"
-    max_episode_steps: int = 200
-    image_size: int = 96
-    camera_mount: str = "bracket_v2"   # mjx_envs.scene.DEFAULT_CAMERA_MOUNT
-    channels: tuple = (32, 64, 128, 256)
-    feature_dim: int = 64
-    hidden_dims: tuple = (1024, 1024)
-    conv_impl: str = "xla"
-    conv_dtype: str = "float32"
-    augment_at_gather: bool = True
-    seed_updates: str = "vmap"
-    domain_randomization: bool = False
-    dr_start_frames: int = 0
-    dr_ramp_frames: int = 30_000
-    eval_domain_randomization: bool = False
-    videos: int = 4
-    logdir: str = ""
-
-    def static_key(self) -> tuple:
-        """Fields that shape the compiled program (seed, schedule and paths do not)."""
-        skip = {"seed", "eval_every", "checkpoint_every", "videos", "logdir", "preset"}
-        return tuple((f.name, getattr(self, f.name)) for f in dataclasses.fields(self) if f.name not in skip)
-
-
-FIELDS = tuple(f.name for f in dataclasses.fields(RunConfig))
-STDDEV_SCHEDULE_UNITS = ("decisions", "frames")
-
-
-def resolve_seed_updates(values: dict) -> dict:
-    """`seed_updates="auto"` -> map for lax (cuDNN) convs on one device, else vmap.
-
-    Measured on an H100 (docs/benchmarks.md): 5 seeds' S2P updates take 19.8 ms
-    under lax.map and 273 ms under vmap, whose per-seed kernels make every conv
-    a grouped conv; one seed under map is the plain program the learner bench
-    times (im2col_first keeps cuDNN convs after its first layer: map too). im2col
-    convs are matmuls, which vmap batches well (the CPU default), and several
-    devices shard the vmapped seeds.
-    """
-    if values.get("seed_updates") != "auto":
-        return values
-    single = len(jax.devices()) == 1 and values.get("conv_impl", "xla") in ("xla", "im2col_first")
-    return {**values, "seed_updates": "map" if single else "vmap"}
-
-
 def config(preset: str = "smoke", **overrides) -> RunConfig:
-    """The validated RunConfig of `preset` with `overrides` (RunConfig field names).
+    """The validated RunConfig of `preset` with `overrides`: experiments.config field names,
+    bare (`frames=...`), dotted (`**{"train.frames": ...}`) or nested (`train={"frames": ...}`).
 
     `logdir` defaults to runs/<preset>_<task>_<method>_s<seed>. Raises
     validate.UsageError (one line) on a bad value.
     """
-    validate.preset(preset, presets.PRESETS)
-    unknown = sorted(set(overrides) - set(FIELDS) | ({"preset"} & set(overrides)))
-    if unknown:
-        raise validate.UsageError(f"unknown config field {unknown[0]!r}; allowed: "
-                                  f"{', '.join(f for f in FIELDS if f != 'preset')}")
-    values = resolve_seed_updates({**presets.resolve(preset), **overrides})
-    cfg = RunConfig(preset=preset, **{k: v for k, v in values.items() if k in FIELDS})
-    if not cfg.logdir:
-        cfg = dataclasses.replace(cfg, logdir=os.path.join(
-            "runs", f"{preset}_{cfg.task}_{cfg.method}_s{cfg.seed}"))
+    cfg = config_lib.make(preset, overrides)
     validate_config(cfg)
     return cfg
 
 
-def _jsonable(v):
-    return json.loads(json.dumps(v))
-
-
-def saved_run_defaults(saved: dict) -> dict:
-    """A config.json "run" of an older run with the values it ran under for fields added since
-    (in place; also returned): what `load_config` and experiments.serve read."""
-    # runs saved before the field existed stored unpadded replay frames
-    saved.setdefault("augment_at_gather", False)
-    saved.setdefault("complete_dist_mm", 1.0)   # runs saved before the option: the paper's eps_f
-    # runs saved before the schedule counted agent steps: frames, and their uniform phase in
-    # frames (every such run had 2-frame decisions)
-    saved.setdefault("stddev_schedule_unit", "frames")
-    if "num_expl_frames" in saved:
-        saved.setdefault("num_expl_steps", saved.pop("num_expl_frames") // 2)
-    saved.setdefault("camera_mount", "bracket_v1")   # runs saved before the option: the first bracket
-    return saved
-
-
-def load_config(logdir: str) -> RunConfig:
-    """The RunConfig saved in `logdir`/config.json (logdir set to `logdir`), older runs'
-    missing fields filled by `saved_run_defaults`."""
-    path = os.path.join(logdir, "config.json")
-    if not os.path.isfile(path):
-        raise validate.UsageError(f"--resume: no run in {logdir} (missing config.json)")
-    try:
-        with open(path) as fh:
-            saved = json.load(fh)["run"]
-    except (ValueError, KeyError, TypeError, OSError) as e:
-        raise validate.UsageError(f"--resume: {path} is unreadable ({type(e).__name__}: {e})") from None
-    if not isinstance(saved, dict):
-        raise validate.UsageError(f"--resume: {path} is unreadable (its 'run' is a {type(saved).__name__}, "
-                                  f"not an object)")
-    saved_run_defaults(saved)
-    try:
-        cfg = RunConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in saved.items() if k in FIELDS})
-    except TypeError as e:
-        raise validate.UsageError(f"--resume: {path} is unreadable ({e})") from None
-    return dataclasses.replace(cfg, logdir=logdir)
-
-
 def validate_config(cfg: RunConfig) -> None:
-    """One-line UsageError for any value that cannot run, before anything compiles."""
-    validate.task(cfg.task)
-    validate.method(cfg.method, METHODS, PLANNED_METHODS)
+    """One-line UsageError for any value that cannot run, before anything compiles: each
+    field's check (experiments.config), then what the devices, scheme and memory allow."""
+    config_lib.check_fields(cfg)
     ndev = len(jax.devices())
-    for name in ("frames", "num_seeds", "utd", "batch_size", "eval_every", "eval_episodes",
-                 "checkpoint_every", "log_every", "max_episode_steps", "feature_dim"):
-        validate.positive_int(name, getattr(cfg, name))
-    for name in ("warmup_frames", "num_expl_steps", "videos", "dr_start_frames", "dr_ramp_frames"):
-        validate.nonnegative_int(name, getattr(cfg, name))
-    validate.seed(cfg.seed, cfg.num_seeds)
-    validate.num_envs(cfg.num_envs, 1 if ndev == 1 or cfg.num_seeds % ndev == 0 else ndev)
-    validate.nonnegative_float("reach_orientation_scale", cfg.reach_orientation_scale)
-    validate.float_range("complete_dist_mm", cfg.complete_dist_mm, 0.1, 10.0)
-    validate.choice("conv_impl", cfg.conv_impl, CONV_IMPLS)
-    validate.choice("stddev_schedule_unit", cfg.stddev_schedule_unit, STDDEV_SCHEDULE_UNITS)
-    validate.choice("seed_updates", cfg.seed_updates, train_lib.SEED_UPDATES)
-    if cfg.seed_updates == "map" and ndev > 1:
-        raise validate.UsageError(f"--seed_updates=map runs seeds one after another on one device; "
+    validate.num_envs(cfg.train.num_envs, 1 if ndev == 1 or cfg.num_seeds % ndev == 0 else ndev, "train.num_envs")
+    if cfg.train.seed_updates == "map" and ndev > 1:
+        raise validate.UsageError(f"--train.seed_updates=map runs seeds one after another on one device; "
                                   f"with {ndev} devices use vmap (seeds are sharded across them)")
-    validate.choice("conv_dtype", cfg.conv_dtype, ("float32", "bfloat16"))
-    validate.int_range("image_size", cfg.image_size, 8, 512)
-    from mjx_envs import scene
-    validate.choice("camera_mount", cfg.camera_mount, tuple(scene.CAMERA_MOUNTS))
-    for name in ("domain_randomization", "eval_domain_randomization"):
-        if not isinstance(getattr(cfg, name), bool):
-            raise validate.UsageError(f"--{name}={getattr(cfg, name)!r}; allowed: true, false")
-    if cfg.action_repeat is not None:
-        validate.positive_int("action_repeat", cfg.action_repeat)
     scheme = make_scheme(cfg)
-    if cfg.max_episode_steps % scheme.env_steps_per_decision:
-        raise validate.UsageError(f"--max_episode_steps={cfg.max_episode_steps} is not a multiple of the "
-                                  f"{scheme.env_steps_per_decision} env steps of a {scheme.name} decision")
+    if cfg.env.max_episode_steps % scheme.env_steps_per_decision:
+        raise validate.UsageError(f"--env.max_episode_steps={cfg.env.max_episode_steps} is not a multiple of "
+                                  f"the {scheme.env_steps_per_decision} env steps of a {scheme.name} decision")
     # replay memory, per device
     spec = make_spec(cfg, scheme)
-    share = max(1, cfg.num_envs * cfg.num_seeds // ndev)
+    num_envs, num_seeds = cfg.train.num_envs, cfg.num_seeds
     try:
         if jax.default_backend() == "cpu":     # CPU devices share the host's memory: all seeds' buffers
-            replay_lib.check_fits(spec.replay_config(cfg.num_envs * cfg.num_seeds, _capacity(cfg, scheme)),
+            replay_lib.check_fits(spec.replay_config(num_envs * num_seeds, _capacity(cfg, scheme)),
                                   available=validate.host_memory_available())
         else:
-            replay_lib.check_fits(spec.replay_config(share, _capacity(cfg, scheme)))
+            replay_lib.check_fits(spec.replay_config(max(1, num_envs * num_seeds // ndev), _capacity(cfg, scheme)))
     except MemoryError as e:
         raise validate.UsageError(str(e)) from None
 
@@ -257,25 +98,30 @@ def make_scheme(cfg: RunConfig):
     """The mjx_envs.wrappers primitive scheme of the config's method (and force penalty)."""
     from mjx_envs import wrappers
     m = METHODS[cfg.method]
-    return wrappers.make_scheme(m.force_scheme if cfg.force_penalty else m.scheme,
-                                action_repeat=cfg.action_repeat)
+    return wrappers.make_scheme(m.force_scheme if cfg.reward.force_penalty else m.scheme,
+                                action_repeat=cfg.env.action_repeat)
+
+
+def shared_fields(lib_config: type, *groups) -> dict:
+    """The fields of the config groups that `lib_config` (a library's config dataclass) has too:
+    how a group's values reach DrQV2Config / TrainConfig without restating them."""
+    names = {f.name for f in dataclasses.fields(lib_config)}
+    return {k: v for g in groups for k, v in dataclasses.asdict(g).items() if k in names}
 
 
 def agent_config(cfg: RunConfig):
-    """The agent's config. The agents count agent steps; --stddev_schedule_unit=frames gives the
-    schedule's 30000 in env frames as its duration in agent steps (30000 / frames per decision)."""
+    """The agent's DrQV2Config: the agent group's fields it has (lr, batch_size, networks, ...).
+    The agents count agent steps; --agent.stddev_schedule_unit=frames gives the schedule's
+    30000 in env frames as its duration in agent steps (30000 / frames per decision)."""
     init, final, duration = DrQV2Config.stddev_schedule
-    if cfg.stddev_schedule_unit == "frames":
+    if cfg.agent.stddev_schedule_unit == "frames":
         duration = duration / make_scheme(cfg).env_steps_per_decision
-    return DrQV2Config(stddev_schedule=(init, final, duration), batch_size=cfg.batch_size, utd=cfg.utd,
-                       channels=tuple(cfg.channels), feature_dim=cfg.feature_dim,
-                       hidden_dims=tuple(cfg.hidden_dims), conv_impl=cfg.conv_impl, conv_dtype=cfg.conv_dtype,
-                       augment_at_gather=cfg.augment_at_gather, num_expl_steps=cfg.num_expl_steps)
+    return DrQV2Config(stddev_schedule=(init, final, duration), **shared_fields(DrQV2Config, cfg.agent))
 
 
 def make_spec(cfg: RunConfig, scheme):
     """The agent's spec (obs shape, per-stream action dims, agent config) for `scheme`."""
-    obs_shape = (scheme.frame_stack, cfg.image_size, cfg.image_size, 3)
+    obs_shape = (scheme.frame_stack, cfg.env.image_size, cfg.env.image_size, 3)
     return METHODS[cfg.method].make_spec(obs_shape, scheme.action_dims, agent_config(cfg))
 
 
@@ -285,20 +131,20 @@ def agent_module(cfg: RunConfig) -> AgentModule:
 
 
 def chunk_iters(cfg: RunConfig, frames_per_decision: int) -> int:
-    return max(1, cfg.log_every // (cfg.num_envs * frames_per_decision))
+    return max(1, cfg.train.log_every // (cfg.train.num_envs * frames_per_decision))
 
 
 def total_chunks(cfg: RunConfig, frames_per_decision: int | None = None) -> int:
     fpd = make_scheme(cfg).env_steps_per_decision if frames_per_decision is None else frames_per_decision
-    per_chunk = chunk_iters(cfg, fpd) * cfg.num_envs * fpd
-    return math.ceil(cfg.frames / per_chunk)
+    per_chunk = chunk_iters(cfg, fpd) * cfg.train.num_envs * fpd
+    return math.ceil(cfg.train.frames / per_chunk)
 
 
 def _capacity(cfg: RunConfig, scheme) -> int:
     fpd = scheme.env_steps_per_decision
-    frames = total_chunks(cfg, fpd) * chunk_iters(cfg, fpd) * cfg.num_envs * fpd
-    return replay_lib.default_capacity_per_env(frames, fpd, cfg.num_envs,
-                                               cfg.max_episode_steps // fpd)
+    frames = total_chunks(cfg, fpd) * chunk_iters(cfg, fpd) * cfg.train.num_envs * fpd
+    return replay_lib.default_capacity_per_env(frames, fpd, cfg.train.num_envs,
+                                               cfg.env.max_episode_steps // fpd)
 
 
 # The eval video's second view: the fixed scene camera (mjx_envs.scene), this size.
@@ -328,7 +174,7 @@ _BUILT: dict[tuple, Built] = {}
 
 def domain_randomization(cfg: RunConfig):
     """The env's randomisation ranges: the defaults of mjx_envs.randomize if any DR flag is on, else None."""
-    if not (cfg.domain_randomization or cfg.eval_domain_randomization):
+    if not (cfg.env.domain_randomization or cfg.env.eval_domain_randomization):
         return None
     from mjx_envs import randomize
     return randomize.DomainRandomization()
@@ -337,18 +183,18 @@ def domain_randomization(cfg: RunConfig):
 def dr_strength(cfg: RunConfig, frames):
     """The curriculum's strength at `frames` nominal training frames (jittable; numpy in, jax out)."""
     from mjx_envs import randomize
-    return randomize.curriculum_strength(frames, cfg.dr_start_frames, cfg.dr_ramp_frames)
+    return randomize.curriculum_strength(frames, cfg.env.dr_start_frames, cfg.env.dr_ramp_frames)
 
 
 def make_env(cfg: RunConfig):
     """The SchemeEnv (primitive scheme over mjx_envs.PegInHole) a run of `cfg` trains on."""
     import mjx_envs as envs
     from mjx_envs import wrappers
-    env = envs.load(cfg.task, observation="pixels", image_size=cfg.image_size, camera_mount=cfg.camera_mount,
-                    max_episode_steps=cfg.max_episode_steps, force_penalty=cfg.force_penalty,
-                    reach_orientation_scale=cfg.reach_orientation_scale,
-                    complete_dist=1e-3 * cfg.complete_dist_mm,
-                    domain_randomization=domain_randomization(cfg))
+    e, r = cfg.env, cfg.reward
+    env = envs.load(cfg.task, observation="pixels", image_size=e.image_size, camera_mount=e.camera_mount,
+                    clearance=1e-3 * e.clearance_mm, max_episode_steps=e.max_episode_steps,
+                    force_penalty=r.force_penalty, reach_orientation_scale=r.reach_orientation_scale,
+                    complete_dist=1e-3 * r.complete_dist_mm, domain_randomization=domain_randomization(cfg))
     return wrappers.SchemeEnv(env, make_scheme(cfg))
 
 
@@ -361,20 +207,20 @@ def build(cfg: RunConfig) -> Built:
     senv = make_env(cfg)
     scheme = senv.scheme
     reset, auto_reset, eval_reset = senv.reset, senv.auto_reset, None
-    if cfg.domain_randomization:      # training resets at the curriculum's strength
+    if cfg.env.domain_randomization:      # training resets at the curriculum's strength
         reset = lambda rng, frames: senv.reset(rng, dr_strength(cfg, frames))               # noqa: E731
         auto_reset = lambda st, frames: senv.auto_reset(st, dr_strength(cfg, frames))     # noqa: E731
         eval_reset = senv.reset       # clean eval: the default scene, no "dr_*" state
-    if cfg.eval_domain_randomization:
+    if cfg.env.eval_domain_randomization:
         eval_reset = lambda rng: senv.reset(rng, 1.0)                                     # noqa: E731
     scene_frame = None
-    if cfg.videos:
+    if cfg.train.videos:
         size = SCENE_VIDEO_SIZE
         scene_frame = lambda st: senv.env.render_one(st.env, camera="scene", size=size)   # noqa: E731
     fns = train_lib.EnvFns(
         reset=reset, step_stream=lambda st, stream, action: senv.step_stream(st, stream, action),
         auto_reset=auto_reset, success=lambda st: st.env.metrics["success"],
-        action_dims=scheme.action_dims, obs_shape=(scheme.frame_stack, cfg.image_size, cfg.image_size, 3),
+        action_dims=scheme.action_dims, obs_shape=(scheme.frame_stack, cfg.env.image_size, cfg.env.image_size, 3),
         frames_per_decision=scheme.env_steps_per_decision,
         decisions_per_episode=senv.decisions_per_episode,
         step_any=senv.step_any if senv.uniform else None,
@@ -384,16 +230,13 @@ def build(cfg: RunConfig) -> Built:
                                 "lateral_mm": 1e3 * st.env.metrics["lateral"],
                                 "orientation_err_deg": jnp.degrees(st.env.metrics["orientation_error"])},
         stage_names=env_lib.STAGES,
-        reset_takes_frames=cfg.domain_randomization, eval_reset=eval_reset,
+        reset_takes_frames=cfg.env.domain_randomization, eval_reset=eval_reset,
         blowup=lambda st: st.env.metrics["blowup"], video_frame=scene_frame)
     spec = make_spec(cfg, scheme)
     fpd = scheme.env_steps_per_decision
-    tcfg = train_lib.TrainConfig(num_envs=cfg.num_envs, num_seeds=cfg.num_seeds,
-                                 chunk_iters=chunk_iters(cfg, fpd), utd=cfg.utd,
-                                 warmup_frames=cfg.warmup_frames, capacity_per_env=_capacity(cfg, scheme),
-                                 eval_episodes=cfg.eval_episodes,
-                                 terminal_on_success=cfg.terminal_on_success,
-                                 seed_updates=cfg.seed_updates)
+    tcfg = train_lib.TrainConfig(num_seeds=cfg.num_seeds, chunk_iters=chunk_iters(cfg, fpd),
+                                 capacity_per_env=_capacity(cfg, scheme),
+                                 **shared_fields(train_lib.TrainConfig, cfg.agent, cfg.train))
     agent = agent_module(cfg)
     shardings = None
     if len(jax.devices()) > 1:
@@ -403,7 +246,7 @@ def build(cfg: RunConfig) -> Built:
     init, run_chunk, evaluate = train_lib.make_train(fns, agent, spec, tcfg, shardings)
     init = jax.jit(init, out_shardings=shardings) if shardings is not None else jax.jit(init)
     built = Built(senv, fns, spec, tcfg, init, run_chunk, evaluate, shardings,
-                  tcfg.chunk_iters * cfg.num_envs * fpd)
+                  tcfg.chunk_iters * cfg.train.num_envs * fpd)
     _BUILT[key] = built
     return built
 
@@ -421,7 +264,7 @@ def precompile(b: Built, cfg: RunConfig, log: Callable[[str], None] | None = Non
     if b.compiled or b.shardings is not None or os.environ.get("S2P_JAX_SERIAL_COMPILE") == "1":
         return
     from concurrent.futures import ThreadPoolExecutor
-    log = _log if log is None else log
+    log = stderr_log if log is None else log
     t0 = time.time()
     guess = _COLD_COMPILE["cpu" if jax.default_backend() == "cpu" else "gpu"]
     log(f"tracing and compiling the training programs (init, evaluate, run_chunk): {guess} on a "
@@ -493,129 +336,6 @@ def _scalar(x):
     return None if not math.isfinite(x) else round(x, 6)
 
 
-# TensorBoard writers, tried in order: tensorboardX is the `.[tb]` extra (numpy and protobuf
-# only); torch's serves where torch and tensorboard are installed anyway.
-TB_MODULES = ("tensorboardX", "torch.utils.tensorboard")
-
-
-def tb_writer(path: str, log: Callable[[str], None] | None = None):
-    """A SummaryWriter from the first of TB_MODULES that is installed, else None (TensorBoard is
-    optional: metrics.jsonl has every scalar). One installed but failing is logged, not fatal."""
-    for mod in TB_MODULES:
-        try:
-            return importlib.import_module(mod).SummaryWriter(path)
-        except ModuleNotFoundError as e:
-            if e.name == mod.split(".")[0]:
-                continue                   # not installed
-            why = e
-        except Exception as e:             # e.g. a protobuf it cannot use
-            why = e
-        (log or _log)(f"warning: {mod} is installed but its SummaryWriter failed "
-                      f"({type(why).__name__}: {' '.join(str(why).split())[:160]}); no tb/ from it")
-    return None
-
-
-def tb_scalars(tb, lines: list[dict]) -> None:
-    """Every float of each metrics line as the scalar `seed<seed>/<key>` at step `frames`."""
-    for line in lines:
-        for k, v in line.items():
-            if isinstance(v, float):
-                tb.add_scalar(f"seed{line['seed']}/{k}", v, line["frames"])
-
-
-def write_gif(path: str, frames: np.ndarray, scale: int = 1, ms: int = 80) -> None:
-    """uint8 (T, H, W, 3) -> animated GIF (pillow)."""
-    from PIL import Image
-    imgs = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST)
-            for f in np.asarray(frames, np.uint8)]
-    imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=ms, loop=0)
-
-
-def read_metrics(run_dir: str) -> list[dict]:
-    """The lines of run_dir/metrics.jsonl (a truncated last line, from a kill mid-write, is skipped)."""
-    path = os.path.join(run_dir, "metrics.jsonl")
-    if not os.path.exists(path):
-        return []
-    out = []
-    with open(path) as fh:
-        for line in fh:
-            try:
-                out.append(json.loads(line))
-            except ValueError:
-                break
-    return out
-
-
-def _truncate_lines(path: str, n: int) -> None:
-    if not os.path.exists(path):
-        if n:
-            raise ckpt_lib.CheckpointError(f"{path} is missing but the checkpoint expects {n} lines")
-        return
-    with open(path) as fh:
-        lines = fh.readlines()
-    if len(lines) < n:
-        raise ckpt_lib.CheckpointError(f"{path} has {len(lines)} lines, the checkpoint expects {n}")
-    with open(path, "w") as fh:
-        fh.writelines(lines[:n])
-
-
-def _write_json_atomic(path: str, obj) -> None:
-    """Write then rename: a kill leaves the old file or the new one, never half of one."""
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=1, default=str)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-# ------------------------------------------------------------------ run directories
-
-LOCK_NAME = ".lock"
-
-
-class RunDirLock:
-    """An exclusive flock on run_dir/.lock for as long as a run uses the directory.
-
-    The kernel drops it when the process dies (kill -9 included), so a stale
-    lock file never blocks a resume; a live holder makes a second run on the
-    directory fail at once with a one-line error, before anything compiles.
-    """
-
-    def __init__(self, run_dir: str):
-        self.run_dir = run_dir
-        self.path = os.path.join(run_dir, LOCK_NAME)
-        self._fh = None
-
-    def __enter__(self):
-        fh = open(self.path, "a+")
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            fh.seek(0)
-            holder = fh.read().strip() or "unknown"
-            fh.close()
-            raise validate.UsageError(f"--logdir={self.run_dir} is in use by another run (pid {holder}); "
-                                      f"wait for it to end or stop it") from None
-        fh.seek(0)
-        fh.truncate()
-        fh.write(f"{os.getpid()}\n")
-        fh.flush()
-        self._fh = fh
-        return self
-
-    def __exit__(self, *exc):
-        if self._fh is not None:
-            fcntl.flock(self._fh, fcntl.LOCK_UN)
-            self._fh.close()
-            self._fh = None
-
-
-def is_empty_run_dir(run_dir: str) -> bool:
-    """True if run_dir is missing or holds nothing but a lock file."""
-    return not os.path.isdir(run_dir) or not (set(os.listdir(run_dir)) - {LOCK_NAME})
-
-
 class _Stop:
     """SIGINT/SIGTERM set a flag; the run checkpoints after the running chunk and exits.
 
@@ -644,17 +364,11 @@ class _Stop:
             signal.signal(sig, old)
 
 
-def _checkpoint_steps(ckpt_dir: str) -> list[int]:
-    if not os.path.isdir(ckpt_dir):
-        return []
-    return sorted(int(s) for s in os.listdir(ckpt_dir) if s.isdigit())
-
-
 def _restore_newest(b: Built, cfg: RunConfig, ckpt_dir: str, log: Callable[[str], None]):
     """(state, meta) of the newest checkpoint that restores; unreadable newer ones are moved
     to run_dir/unreadable_checkpoints/ (orbax only saves steps above its latest). None if
     there is no checkpoint; UsageError if none restores (nothing moved then)."""
-    steps = _checkpoint_steps(ckpt_dir)
+    steps = checkpoint_steps(ckpt_dir)
     if not steps:
         return None
     abstract = jax.eval_shape(b.init, train_lib.seed_keys(cfg.seed, cfg.num_seeds))
@@ -684,23 +398,6 @@ def _restore_newest(b: Built, cfg: RunConfig, ckpt_dir: str, log: Callable[[str]
             shutil.move(os.path.join(ckpt_dir, str(s)), dest)
         log(f"resume: {errors[0]}; resuming from checkpoint {step} (the unreadable one is kept in {aside})")
     return state, meta
-
-
-def checkpoint_meta(run_dir: str) -> dict | None:
-    """The JSON metadata of run_dir's newest checkpoint (chunk, metrics_lines, frames), or None.
-
-    Reads one small file: how `--resume` tells a finished run without compiling.
-    """
-    ckpt_dir = os.path.join(run_dir, "checkpoints")
-    for step in reversed(_checkpoint_steps(ckpt_dir)):
-        ckpt = ckpt_lib.Checkpointer(ckpt_dir, create=False)
-        try:
-            return ckpt.read_meta(step)
-        except ckpt_lib.CheckpointError:
-            continue
-        finally:
-            ckpt.close()
-    return None
 
 
 # ------------------------------------------------------------------ train
@@ -733,13 +430,9 @@ class TrainResult:
         return out
 
 
-def _log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
 def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, resume: bool = False,
           stop_after_chunks: int | None = None, max_nonfinite_chunks: int = MAX_NONFINITE_CHUNKS,
-          preset_source: str = "explicit", log: Callable[[str], None] = _log) -> TrainResult:
+          preset_source: str = "explicit", log: Callable[[str], None] = stderr_log) -> TrainResult:
     """Train (or resume) the run of `cfg` in cfg.logdir; returns its metrics.
 
     progress(info) is called after the first evaluation and after every chunk
@@ -770,11 +463,7 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
     n_chunks = total_chunks(cfg, fpd)
 
     if resume:
-        saved = load_config(run_dir)
-        diff = [k for k in FIELDS if k != "logdir" and _jsonable(getattr(saved, k)) != _jsonable(getattr(cfg, k))]
-        if diff:
-            raise validate.UsageError(f"--{diff[0]}={getattr(cfg, diff[0])!r} differs from the run's "
-                                      f"{getattr(saved, diff[0])!r} ({run_dir}/config.json); drop it to resume")
+        config_lib.check_resume(load_config(run_dir), cfg.leaves(), run_dir)
     elif not is_empty_run_dir(run_dir):
         raise validate.UsageError(f"--logdir={run_dir} exists and is not empty; pass --resume to continue "
                                   f"it or choose another --logdir")
@@ -791,7 +480,7 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
             raise validate.UsageError(f"--logdir={run_dir} exists and is not empty; pass --resume to continue "
                                       f"it or choose another --logdir")
         b = build(cfg)
-        resolved = {"run": dataclasses.asdict(cfg),
+        resolved = {"run": config_lib.to_json(cfg),
                     "derived": {"chunk_iters": b.train_config.chunk_iters, "frames_per_chunk": b.frames_per_chunk,
                                 "total_chunks": n_chunks, "total_frames": n_chunks * b.frames_per_chunk,
                                 "capacity_per_env": b.train_config.capacity_per_env,
@@ -801,7 +490,7 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
                                 "decisions_per_episode": b.env_fns.decisions_per_episode,
                                 "scheme": b.env.scheme.name, "action_dims": list(b.env_fns.action_dims),
                                 "replay_bytes": replay_lib.buffer_bytes(b.spec.replay_config(
-                                    cfg.num_envs, b.train_config.capacity_per_env)) * cfg.num_seeds,
+                                    cfg.train.num_envs, b.train_config.capacity_per_env)) * cfg.num_seeds,
                                 "devices": [str(d) for d in jax.devices()],
                                 "preset_source": preset_source},
                     "agent": dataclasses.asdict(b.spec.config)}
@@ -812,7 +501,7 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
         resolved["derived"]["tensorboard"] = "tb/" if tb is not None else "unavailable (pip install '.[tb]')"
         if not resume:
             # before the compile: from here on the directory is a run that --resume continues
-            _write_json_atomic(os.path.join(run_dir, "config.json"), resolved)
+            write_json_atomic(os.path.join(run_dir, "config.json"), resolved)
         seeds = [cfg.seed + i for i in range(cfg.num_seeds)]
 
         def stopped_early(where: str) -> TrainResult:
@@ -836,7 +525,7 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
             state, meta = restored
             chunk, n_lines = int(meta["chunk"]), int(meta["metrics_lines"])
             try:
-                _truncate_lines(metrics_path, n_lines)
+                truncate_lines(metrics_path, n_lines)
             except ckpt_lib.CheckpointError as e:
                 raise validate.UsageError(f"--resume: {e}") from None
         else:
@@ -850,12 +539,13 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
             m, video = b.fn("evaluate")(state.seeds.agent, train_lib.eval_keys(cfg.seed, cfg.num_seeds, c))
             m = jax.tree.map(np.asarray, m)
             frames = c * b.frames_per_chunk
-            vid_every = max(1, cfg.frames // max(cfg.videos - 1, 1))
-            if cfg.videos and (c == 0 or c == n_chunks or _due(vid_every, frames, frames - b.frames_per_chunk)):
+            videos = cfg.train.videos
+            vid_every = max(1, cfg.train.frames // max(videos - 1, 1))
+            if videos and (c == 0 or c == n_chunks or _due(vid_every, frames, frames - b.frames_per_chunk)):
                 wrist, scene = video if isinstance(video, tuple) else (video, None)
                 os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
                 write_gif(os.path.join(run_dir, "videos", f"eval_{frames:08d}_seed{seeds[0]}.gif"),
-                          np.asarray(wrist[0]), scale=max(1, 96 // cfg.image_size))
+                          np.asarray(wrist[0]), scale=max(1, 96 // cfg.env.image_size))
                 if scene is not None:     # the same episode from the fixed scene camera, at the same pace
                     per_decision = max(1, (wrist.shape[1] - 1) // max(1, scene.shape[1] - 1))
                     write_gif(os.path.join(run_dir, "videos", f"3rd_person_{frames:08d}_seed{seeds[0]}.gif"),
@@ -901,7 +591,7 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
                 done_here += 1
                 frames = chunk * b.frames_per_chunk
                 fps = b.frames_per_chunk * cfg.num_seeds / dt
-                due_eval = chunk == n_chunks or _due(cfg.eval_every, frames, frames - b.frames_per_chunk)
+                due_eval = chunk == n_chunks or _due(cfg.train.eval_every, frames, frames - b.frames_per_chunk)
                 ev = evaluate(chunk) if due_eval else None
                 lines = []
                 for i, s in enumerate(seeds):
@@ -915,7 +605,7 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
                             **{k: _scalar(v[i]) for k, v in (ev or {}).items()
                                if k not in ("eval_success", "eval_return")},
                             **({"dr_strength": round(float(dr_strength(cfg, frames)), 6)}
-                               if cfg.domain_randomization else {}),
+                               if cfg.env.domain_randomization else {}),
                             "fps": round(fps, 2), "chunk_seconds": round(dt, 3),
                             "wall_seconds": round(time.time() - t_start, 1)}
                     updated = bool(m["updates"][i])      # learner metrics are None before the first update
@@ -929,7 +619,7 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
                                  if max_nonfinite_chunks and k >= max_nonfinite_chunks)
                 stopping = stop.signum is not None or bool(diverged) or (stop_after_chunks is not None
                                                                          and done_here >= stop_after_chunks)
-                if chunk == n_chunks or stopping or _due(cfg.checkpoint_every, frames, frames - b.frames_per_chunk):
+                if chunk == n_chunks or stopping or _due(cfg.train.checkpoint_every, frames, frames - b.frames_per_chunk):
                     save(chunk)
                 report(chunk, lines, fps)
                 if stopping:

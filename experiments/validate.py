@@ -133,18 +133,19 @@ BOOL_WORDS = {"true": True, "false": False}
 
 
 def bool_flag(parser: Parser, name: str, default: bool | None = False, help: str = "",
-              sweep: bool = False) -> None:
+              sweep: bool = False, dest: str | None = None, negative: str | None = None) -> None:
     """A boolean option of every CLI: `--NAME` (true), `--no_NAME` (false), and, as older
     commands spell it, `--NAME=true` / `--NAME=false`; any other value is a one-line error.
 
     default None: absent means "not given" (the preset's value; say it in `help` as
     `[default: ...]`). sweep=True: a list of the values given, in order, for
     benchmarks that sweep both (`--NAME=false,true`, or `--no_NAME --NAME`); absent:
-    `default`.
+    `default`. `dest` (default NAME) and `negative` (default `--no_NAME`) for a config
+    tree's flags (`--reward.force_penalty` / `--reward.no_force_penalty`).
     """
     if not isinstance(parser, Parser):
         raise TypeError("bool_flag needs a validate.Parser (it spells --NAME=true|false)")
-    action = parser.add_argument(f"--{name}", f"--no_{name}", dest=name, action=_BoolFlag,
+    action = parser.add_argument(f"--{name}", negative or f"--no_{name}", dest=dest or name, action=_BoolFlag,
                                  default=default, sweep=sweep, help=help)
     if not parser._bool_flags:
         parser.epilog = BOOL_NOTE + (f"\n{parser.epilog}" if parser.epilog else "")
@@ -221,11 +222,11 @@ def positive_int(flag: str, value, high: int = MAX_INT) -> int:
     return value
 
 
-def num_envs(value, multiple_of: int = 1) -> int:
-    if not isinstance(value, int) or not (1 <= value <= MAX_NUM_ENVS):
-        raise UsageError(f"--num_envs={value!r} must be an integer in [1, {MAX_NUM_ENVS}]")
+def num_envs(value, multiple_of: int = 1, flag: str = "num_envs") -> int:
+    if not _is_int(value) or not (1 <= value <= MAX_NUM_ENVS):
+        raise UsageError(f"--{flag}={value!r} must be an integer in [1, {MAX_NUM_ENVS}]")
     if value % multiple_of:
-        raise UsageError(f"--num_envs={value} must be a multiple of {multiple_of} (the device count)")
+        raise UsageError(f"--{flag}={value} must be a multiple of {multiple_of} (the device count)")
     return value
 
 

@@ -98,13 +98,13 @@ def test_mount_option_and_its_errors():
 
 def test_run_flag_and_resume_of_runs_saved_before_it(tmp_path):
     import json
-    from experiments import run, validate
-    assert run.RunConfig.__dataclass_fields__["camera_mount"].default == scene.DEFAULT_CAMERA_MOUNT
+    from experiments import config, run, validate
+    assert config.RunConfig().env.camera_mount == scene.DEFAULT_CAMERA_MOUNT
     cfg, _ = run.resolve(["--preset=smoke", "--camera_mount=bracket_v1", f"--logdir={tmp_path / 'a'}"])
     assert cfg.camera_mount == "bracket_v1"
-    with pytest.raises(validate.UsageError, match="--camera_mount='wide'; allowed: bracket_v1, bracket_v2"):
+    with pytest.raises(validate.UsageError, match="--env.camera_mount='wide'; allowed: bracket_v1, bracket_v2"):
         run.resolve(["--preset=smoke", "--camera_mount=wide", f"--logdir={tmp_path / 'b'}"])
-    old = dataclasses.asdict(run.RunConfig(preset="smoke"))
+    old = config.flat_view(config.to_json(config.RunConfig(preset="smoke")))   # the flat form of older runs
     del old["camera_mount"]   # a config.json written before the option
     (tmp_path / "c").mkdir()
     (tmp_path / "c" / "config.json").write_text(json.dumps({"run": old}))

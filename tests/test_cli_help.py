@@ -165,8 +165,10 @@ def test_run_and_bench_take_the_same_boolean_spellings():
     from experiments import bench_learner, bench_train, run
     p = run.build_parser()
     for argv, want in ((["--force_penalty"], True), (["--force_penalty=true"], True),
-                       (["--no_force_penalty"], False), (["--force_penalty=false"], False), ([], None)):
-        assert p.parse_args(argv).force_penalty is want, argv
+                       (["--no_force_penalty"], False), (["--force_penalty=false"], False), ([], None),
+                       (["--reward.force_penalty"], True), (["--reward.no_force_penalty"], False),
+                       (["--reward.force_penalty=false"], False)):
+        assert getattr(p.parse_args(argv), "reward.force_penalty") is want, argv
     assert p.parse_args(["--no_progress"]).progress is False and p.parse_args([]).progress is True
     t = bench_train.build_parser()
     assert t.parse_args([]).augment_at_gather is None

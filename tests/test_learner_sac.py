@@ -162,7 +162,8 @@ def test_cli_builds_s2p_sac(tmp_path):
     scheme = training.make_scheme(cfg)
     spec = training.make_spec(cfg, scheme)
     assert isinstance(spec.config, SACConfig) and spec.num_streams == 2
-    assert spec.config.batch_size == cfg.batch_size and spec.config.utd == cfg.utd
+    assert spec.config.batch_size == cfg.agent.batch_size and spec.config.lr == cfg.agent.lr
+    assert not hasattr(spec.config, "utd")     # one UTD: TrainConfig's (the run's agent.utd)
 
 
 def test_s2p_sac_learns_toy_insertion():

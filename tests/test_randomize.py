@@ -303,7 +303,7 @@ def test_bad_dr_bool_is_a_one_line_error(tmp_path):
 
 
 def test_dr_flags_resolve_presets_and_resume_config(tmp_path):
-    from experiments import presets, run, validate
+    from experiments import config, presets, run, validate
     cfg, _ = run.resolve(_tiny() + [f"--logdir={tmp_path}/a"])
     assert (cfg.domain_randomization, cfg.eval_domain_randomization) == (False, False)
     assert run.domain_randomization(cfg) is None
@@ -317,14 +317,15 @@ def test_dr_flags_resolve_presets_and_resume_config(tmp_path):
     # --resume: the saved run's flags rule; a run saved before the flags existed has DR off
     d = tmp_path / "old"
     d.mkdir()
-    saved = {k: v for k, v in dataclasses.asdict(cfg).items() if not k.startswith(("dr_", "domain_", "eval_dom"))}
+    flat = config.flat_view(config.to_json(cfg))     # config.json's "run" as older runs wrote it
+    saved = {k: v for k, v in flat.items() if not k.startswith(("dr_", "domain_", "eval_dom"))}
     (d / "config.json").write_text(json.dumps({"run": saved}))
     old, _ = run.resolve(["--resume", f"--logdir={d}"])
     assert not old.domain_randomization
-    (d / "config.json").write_text(json.dumps({"run": dataclasses.asdict(cfg)}))
+    (d / "config.json").write_text(json.dumps({"run": config.to_json(cfg)}))
     new, _ = run.resolve(["--resume", f"--logdir={d}"])
     assert new.domain_randomization and new.dr_ramp_frames == 2_000
-    with pytest.raises(validate.UsageError, match="--domain_randomization=False differs"):
+    with pytest.raises(validate.UsageError, match="--env.domain_randomization=False differs"):
         run.resolve(["--resume", f"--logdir={d}", "--domain_randomization=false"])
 
 

@@ -5,7 +5,7 @@ import struct
 
 import pytest
 
-from experiments import training
+from experiments import rundir, training
 
 LINES = [{"frames": 0, "seed": 3, "chunk": 0, "eval_success": 0.0, "eval_return": 1.5, "train_return": None},
          {"frames": 2048, "seed": 3, "chunk": 1, "eval_success": 0.25, "eval_return": 7.25, "updates": 64,
@@ -44,7 +44,7 @@ def test_tb_writer_writes_the_float_metrics_as_scalars(tmp_path):
 
 
 def test_tb_writer_is_none_without_a_writer_package(tmp_path, monkeypatch):
-    monkeypatch.setattr(training, "TB_MODULES", ("no_such_tb_writer", "no_such_pkg.utils.tensorboard"))
+    monkeypatch.setattr(rundir, "TB_MODULES", ("no_such_tb_writer", "no_such_pkg.utils.tensorboard"))
     logged = []
     assert training.tb_writer(str(tmp_path / "tb"), log=logged.append) is None
     assert logged == [] and not (tmp_path / "tb").exists()
@@ -57,7 +57,7 @@ def test_tb_writer_logs_an_installed_writer_that_fails(tmp_path, monkeypatch):
     def broken(path):
         raise TypeError("Descriptors cannot be created directly")
     monkeypatch.setattr(tensorboardX, "SummaryWriter", broken)
-    monkeypatch.setattr(training, "TB_MODULES", ("tensorboardX",))
+    monkeypatch.setattr(rundir, "TB_MODULES", ("tensorboardX",))
     logged = []
     assert training.tb_writer(str(tmp_path / "tb"), log=logged.append) is None
     assert logged == ["warning: tensorboardX is installed but its SummaryWriter failed (TypeError: "

@@ -16,7 +16,7 @@ import sys
 import numpy as np
 import pytest
 
-from experiments import run, training, validate
+from experiments import config, run, training, validate
 
 TINY = ["--preset=smoke", "--task=square", "--frames=160", "--log_every=40", "--warmup_frames=40",
         "--num_expl_steps=20", "--eval_every=80", "--checkpoint_every=80", "--max_episode_steps=20",
@@ -242,8 +242,7 @@ def test_resume_of_a_run_saved_before_augment_at_gather_keeps_unpadded_frames(tm
     """A config.json without the field (older runs) resumes with the replay layout it was saved with."""
     cfg, _ = run.resolve(TINY + [f"--logdir={tmp_path}/new"])
     assert cfg.augment_at_gather                      # the default now: frames stored padded
-    saved = {k: v for k, v in json.loads(json.dumps(
-        dataclasses.asdict(cfg))).items() if k != "augment_at_gather"}
+    saved = {k: v for k, v in config.flat_view(config.to_json(cfg)).items() if k != "augment_at_gather"}
     old = tmp_path / "old"
     old.mkdir()
     (old / "config.json").write_text(json.dumps({"run": saved}))

@@ -43,7 +43,6 @@ class DrQV2Config:
     tau: float = 0.01                                   # Polyak rate of the target critic
     stddev_schedule: tuple = (1.0, 0.1, 30000.0)        # linear(init, final, agent steps)
     stddev_clips: tuple = (0.3, 0.3)                    # c per stream (c_loc, c_ins)
-    utd: int = 2                                        # updates per collected transition
     num_expl_steps: int = 2000                          # agent steps of uniform actions first (DrQ-v2's)
     aug_pad: int = 4
     channels: tuple = (32, 64, 128, 256)
