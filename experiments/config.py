@@ -227,13 +227,13 @@ LEAVES: dict[str, dataclasses.Field] = _leaf_fields()      # dotted name -> its 
 ALIASES: dict[str, str] = {n.rpartition(".")[2]: n for n in LEAVES}   # bare name -> dotted name
 assert len(ALIASES) == len(LEAVES), "a leaf name is repeated across the config groups"
 FIELDS = tuple(LEAVES)
-_TYPES = {**typing.get_type_hints(RunConfig),
+LEAF_TYPES = {**typing.get_type_hints(RunConfig),
           **{f"{g}.{k}": t for g, cls in GROUPS.items() for k, t in typing.get_type_hints(cls).items()}}
 
 
 def leaf_type(name: str):
     """int, float, str, bool or tuple (of ints) of a leaf; `int | None` is int."""
-    t = _TYPES[name]
+    t = LEAF_TYPES[name]
     args = [a for a in typing.get_args(t) if a is not type(None)]
     return args[0] if args else t
 
