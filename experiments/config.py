@@ -228,7 +228,7 @@ ALIASES: dict[str, str] = {n.rpartition(".")[2]: n for n in LEAVES}   # bare nam
 assert len(ALIASES) == len(LEAVES), "a leaf name is repeated across the config groups"
 FIELDS = tuple(LEAVES)
 LEAF_TYPES = {**typing.get_type_hints(RunConfig),
-          **{f"{g}.{k}": t for g, cls in GROUPS.items() for k, t in typing.get_type_hints(cls).items()}}
+              **{f"{g}.{k}": t for g, cls in GROUPS.items() for k, t in typing.get_type_hints(cls).items()}}
 
 
 def leaf_type(name: str):

@@ -85,6 +85,8 @@ def test_gpu_runs_names_deviations_and_kills_runs_that_ignore_sigterm():
         "D_trapezoid_s2p_drqv2_orient2_eps1.5_s0x1"
     assert gpu_runs.run_name(["--complete_dist_mm=1"], "D") == "D_trapezoid_s2p_drqv2_s0x1"
     assert gpu_runs.run_name(["--complete_dist_mm=2.0"], "D") == "D_trapezoid_s2p_drqv2_eps2_s0x1"
+    assert gpu_runs.run_name(["--reward.complete_dist_mm=2.0", "--reward.reach_orientation_scale=2"], "D") == \
+        "D_trapezoid_s2p_drqv2_orient2_eps2_s0x1"                                # the dotted flags
     t0 = time.time()
     polite = subprocess.Popen(["sleep", "30"])                                  # dies on SIGTERM
     stubborn = subprocess.Popen(["bash", "-c", "trap '' TERM; sleep 30"])      # needs SIGKILL

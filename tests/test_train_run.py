@@ -88,6 +88,20 @@ def test_resume_continues_exactly(runs):
         assert b.run_chunk._cache_size() == 1
 
 
+def test_a_run_with_an_older_flat_config_json_resumes_exactly(runs, tmp_path):
+    """config.json is the nested tree now; a run saved with the flat "run" of older code (and
+    without the fields added since: lr, clearance_mm) resumes to the same metrics."""
+    d = tmp_path / "flat"
+    shutil.copytree(f"{runs['root']}/stopped_copy", d)
+    data = json.loads((d / "config.json").read_text())
+    assert not config.is_flat(data["run"]) and data["run"]["train"]["frames"] == 160
+    flat = {k: v for k, v in config.flat_view(data["run"]).items() if k not in ("lr", "clearance_mm")}
+    (d / "config.json").write_text(json.dumps({**data, "run": flat}))
+    assert training.load_config(str(d)) == training.load_config(f"{runs['root']}/stopped_copy").replace(logdir=str(d))
+    run.main(["--resume", f"--logdir={d}", "--no_progress"])
+    assert _stable(_lines(d)) == _stable(_lines(runs["full"]))
+
+
 def test_resume_errors_leave_the_run_alone(runs):
     root = runs["root"]
     bad = f"{root}/corrupt"

@@ -107,10 +107,13 @@ def verify(run_dirs: list[str], repo: str) -> bool:
 
 
 def _flag(args: list[str], name: str, default: str) -> str:
+    """The last value of `--name=V` or its dotted form (`--reward.name=V`, experiments.config)."""
+    value = default
     for a in args:
-        if a.startswith(f"--{name}="):
-            return a.split("=", 1)[1]
-    return default
+        flag, eq, v = a.partition("=")
+        if eq and flag.startswith("--") and flag[2:].rpartition(".")[2] == name:
+            value = v
+    return value
 
 
 def run_name(args: list[str], date: str) -> str:
