@@ -11,13 +11,14 @@ imports `mjx_envs` (the MJX env) nor the reverse. `experiments.run` is this
 module plus argument parsing; `experiments.serve`, `experiments.bench train`
 and the notebook call the same public functions.
 
-A run directory holds config.json (written atomically before anything
-compiles), metrics.jsonl, videos/ (wrist-camera GIF and third-person GIF of
-the same eval episode), checkpoints/ (orbax), tb/ (if a TensorBoard writer
-imports) and .lock (held while a run uses the directory). It is always
-either resumable or restartable: `train(..., resume=True)` continues from the
-newest checkpoint that restores, and restarts from chunk 0 when the run was
-stopped before its first checkpoint. See docs/training.md.
+The config is experiments.config's tree (RunConfig, presets, config.json);
+the run directory's files are experiments.rundir's (config.json written
+atomically before anything compiles, metrics.jsonl, videos/ with the wrist-camera
+and third-person GIFs of one eval episode, checkpoints/, tb/, .lock); both are
+re-exported here. A run directory is always either resumable or restartable:
+`train(..., resume=True)` continues from the newest checkpoint that restores,
+and restarts from chunk 0 when the run was stopped before its first
+checkpoint. See docs/training.md.
 """
 from __future__ import annotations
 
