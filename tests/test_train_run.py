@@ -16,7 +16,7 @@ import sys
 import numpy as np
 import pytest
 
-from experiments import run, training, validate
+from experiments import config, run, training, validate
 
 TINY = ["--preset=smoke", "--task=square", "--frames=160", "--log_every=40", "--warmup_frames=40",
         "--num_expl_steps=20", "--eval_every=80", "--checkpoint_every=80", "--max_episode_steps=20",
@@ -86,6 +86,20 @@ def test_resume_continues_exactly(runs):
         assert set(b.compiled) == {"init", "evaluate", "run_chunk"} and b.run_chunk._cache_size() == 0
     else:            # S2P_JAX_SERIAL_COMPILE=1: the lazily jitted chunk compiled once
         assert b.run_chunk._cache_size() == 1
+
+
+def test_a_run_with_an_older_flat_config_json_resumes_exactly(runs, tmp_path):
+    """config.json is the nested tree now; a run saved with the flat "run" of older code (and
+    without the fields added since: lr, clearance_mm) resumes to the same metrics."""
+    d = tmp_path / "flat"
+    shutil.copytree(f"{runs['root']}/stopped_copy", d)
+    data = json.loads((d / "config.json").read_text())
+    assert not config.is_flat(data["run"]) and data["run"]["train"]["frames"] == 160
+    flat = {k: v for k, v in config.flat_view(data["run"]).items() if k not in ("lr", "clearance_mm")}
+    (d / "config.json").write_text(json.dumps({**data, "run": flat}))
+    assert training.load_config(str(d)) == training.load_config(f"{runs['root']}/stopped_copy").replace(logdir=str(d))
+    run.main(["--resume", f"--logdir={d}", "--no_progress"])
+    assert _stable(_lines(d)) == _stable(_lines(runs["full"]))
 
 
 def test_resume_errors_leave_the_run_alone(runs):
@@ -242,8 +256,7 @@ def test_resume_of_a_run_saved_before_augment_at_gather_keeps_unpadded_frames(tm
     """A config.json without the field (older runs) resumes with the replay layout it was saved with."""
     cfg, _ = run.resolve(TINY + [f"--logdir={tmp_path}/new"])
     assert cfg.augment_at_gather                      # the default now: frames stored padded
-    saved = {k: v for k, v in json.loads(json.dumps(
-        dataclasses.asdict(cfg))).items() if k != "augment_at_gather"}
+    saved = {k: v for k, v in config.flat_view(config.to_json(cfg)).items() if k != "augment_at_gather"}
     old = tmp_path / "old"
     old.mkdir()
     (old / "config.json").write_text(json.dumps({"run": saved}))
