@@ -42,13 +42,15 @@ for s in $sections; do
       # PAPER_STOP=1 sends SIGTERM (each run checkpoints after its chunk) and packs their final state
       # (the last call: PAPER_PACK_AT a little under the budget_left_s that the previous reply's lease gave)
       # PAPER_WITH="sections": run once, right after the runs start, while they compile
+      # PAPER_UNTIL=F: each run stops (checkpointed) at F frames, breadth first; the call packs early when all have
       bg=/tmp/paper; mkdir -p "$bg"; call=$(( $(cat "$bg/.calls" 2>/dev/null || echo 0) + 1 )); echo $call > "$bg/.calls"
       if [ ! -e "$bg/gpu_runs.out" ]; then
         paper_runs
         python -c "import jax; jax.print_environment_info()" > "$bg/env_info.txt" 2>&1
         echo "== paperbg: starting ${#runs[@]} runs ($(date +%T))"
         setsid nohup python tools/gpu_runs.py --out "$bg" --tag paper_final --commit "${COMMIT:-unknown}" \
-          --root "$bg/runs" --timeout 3000 --grace 120 -- "${runs[@]}" > "$bg/gpu_runs.out" 2>&1 < /dev/null &
+          --root "$bg/runs" --timeout 3000 --grace 120 ${PAPER_UNTIL:+--until_frames "$PAPER_UNTIL"} -- "${runs[@]}" \
+          > "$bg/gpu_runs.out" 2>&1 < /dev/null &
         setsid nohup bash -c "while :; do nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used \
           --format=csv,noheader >> $bg/gpu_util.csv; sleep 10; done" > /dev/null 2>&1 < /dev/null &
         # PAPER_WITH: sections run in the runs' compile window (GPU idle, about 170 s), e.g. cmdbuf
@@ -61,8 +63,9 @@ for s in $sections; do
         pkill -KILL -f "experiments.run" || true; sleep 5
         [ -e "$bg/paper_final.tar.gz" ] && cp "$bg/paper_final.tar.gz" "$out/" || python tools/gpu_runs.py --snapshot "$bg/runs" "$out" "paper_$call"
       else
-        sleep $(( ${PAPER_PACK_AT:-570} - SECONDS > 0 ? ${PAPER_PACK_AT:-570} - SECONDS : 0 ))
-        echo "== paperbg call $call: packing ($(date +%T))"; python tools/gpu_runs.py --snapshot "$bg/runs" "$out" "paper_$call"
+        # to PAPER_PACK_AT s, or until every run has ended (PAPER_UNTIL reached or finished)
+        while [ $SECONDS -lt ${PAPER_PACK_AT:-570} ] && pgrep -f "tools/gpu_runs.py" > /dev/null; do sleep 5; done
+        echo "== paperbg call $call: packing ($(date +%T)); runs going: $(pgrep -fc 'experiments.run' || true)"; python tools/gpu_runs.py --snapshot "$bg/runs" "$out" "paper_$call"
       fi
       cp "$bg/gpu_util.csv" "$bg/gpu_runs.out" "$bg/env_info.txt" "$out/" 2>/dev/null; tail -3 "$bg/gpu_util.csv" ;;
     cmdbuf)  # issue 24: S2P update (128 per scan, the loop's count) under XLA's command-buffer settings
