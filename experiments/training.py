@@ -201,7 +201,7 @@ def make_env(cfg: RunConfig):
 
 def build(cfg: RunConfig) -> Built:
     """Env, agent and the (not yet compiled) jitted functions; memoised on the static config."""
-    key = cfg.static_key()
+    key = (cfg.static_key(), bool(cfg.train.videos))   # videos add the third-person camera to evaluate
     if key in _BUILT:
         return _BUILT[key]
     from mjx_envs import env as env_lib

@@ -149,3 +149,14 @@ def test_bad_tree_values_in_config_json_are_one_line(tmp_path):
     (d / "config.json").write_text(json.dumps({"run": {"task": "square", "env": {}, "agent": [1, 2]}}))
     with pytest.raises(validate.UsageError, match="config.json is unreadable"):
         training.load_config(str(d))
+
+
+def test_build_memo_keeps_runs_with_and_without_videos_apart():
+    """build() is memoised on the program's fields; videos add the third-person camera to
+    `evaluate`, so a build without them must not be reused by a run that records them."""
+    from experiments import training
+    cfg = training.config("smoke", task="square", videos=0, logdir="/tmp/unused_memo_run")
+    plain, filmed = training.build(cfg), training.build(cfg.replace(videos=3))
+    assert plain is not filmed
+    assert plain.env_fns.video_frame is None and filmed.env_fns.video_frame is not None
+    assert training.build(cfg.replace(seed=5)) is plain   # the seed does not shape the program
