@@ -69,8 +69,8 @@ for s in $sections; do
       fi
       cp "$bg/gpu_util.csv" "$bg/gpu_runs.out" "$bg/env_info.txt" "$out/" 2>/dev/null; tail -3 "$bg/gpu_util.csv" ;;
     cmdbuf)  # issue 24: S2P update (128 per scan, the loop's count) under XLA's command-buffer settings
-      i=0; for f in "" "--xla_gpu_enable_command_buffer=" \
-               "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"; do
+      i=0; for f in "" "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
+               "--xla_gpu_enable_command_buffer="; do
         i=$((i + 1)); echo "== learner, XLA_FLAGS='$f' ($(date +%T))"
         XLA_FLAGS="$f" XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 150 python -m experiments.bench learner \
           --agents s2p --updates 128 --no_flops 2>&1 | grep -v warp | tee "$out/cmdbuf_$i.txt" | tail -4
