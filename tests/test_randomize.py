@@ -281,11 +281,12 @@ def _tiny():
 
 
 @pytest.mark.parametrize("flags, message", [
-    (["--domain_randomization=true", "--dr_ramp_frames=-1"], "--dr_ramp_frames=-1 must be a non-negative integer"),
-    (["--domain_randomization=true", "--dr_start_frames=-5"], "--dr_start_frames=-5 must be a non-negative integer"),
-    (["--dr_start_frames=100"], "--dr_start_frames=100 sets the randomisation curriculum; it needs "
-                                "--domain_randomization (now false)"),
-    (["--no_domain_randomization", "--dr_ramp_frames=5"], "it needs --domain_randomization (now false)"),
+    # errors name the flag by its dotted name, also when the bare alias was typed
+    (["--domain_randomization=true", "--dr_ramp_frames=-1"], "--env.dr_ramp_frames=-1 must be a non-negative integer"),
+    (["--domain_randomization=true", "--env.dr_start_frames=-5"], "--env.dr_start_frames=-5 must be a non-negative integer"),
+    (["--dr_start_frames=100"], "--env.dr_start_frames=100 sets the randomisation curriculum; it needs "
+                                "--env.domain_randomization (now false)"),
+    (["--env.no_domain_randomization", "--dr_ramp_frames=5"], "it needs --env.domain_randomization (now false)"),
 ])
 def test_bad_dr_flags_one_line(flags, message, tmp_path):
     from experiments import run, validate
