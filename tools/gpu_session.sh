@@ -20,9 +20,9 @@ run1() {  # run1 METHOD SEED TAG END: a 1-seed run on RUN_TASK with RUN_ARGS, st
     --timeout $(($4 - SECONDS)) --grace 25 -- \
     "--task=${RUN_TASK:-x_shape} --method=$1 --seed=$2 --eval_every=5000 ${RUN_ARGS:---reach_orientation_scale=2}"
 }
-paper_runs() {  # sets runs: issue 23's runs, PAPER_TASKS x PAPER_SEEDS x (S2P-DrQ-v2, DrQ-v2), the paper's reward
+paper_runs() {  # sets runs: issue 23's runs, PAPER_TASKS x PAPER_SEEDS x (S2P-DrQ-v2, DrQ-v2), the paper's reward; PAPER_METHODS narrows the methods
   runs=()
-  for t in ${PAPER_TASKS:-x_shape v_shape trapezoid}; do for sd in ${PAPER_SEEDS:-0}; do for m in s2p_drqv2 drqv2; do
+  for t in ${PAPER_TASKS:-x_shape v_shape trapezoid}; do for sd in ${PAPER_SEEDS:-0}; do for m in ${PAPER_METHODS:-s2p_drqv2 drqv2}; do
     runs+=("--task=$t --method=$m --seed=$sd --frames=60000 --eval_every=5000 --eval_episodes=20")
   done; done; done
 }
