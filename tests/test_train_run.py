@@ -131,11 +131,11 @@ def test_resume_errors_leave_the_run_alone(runs):
     ("--task=hexagon", "unknown task 'hexagon'; allowed: square"),
     ("--method=ppo", "unknown method 'ppo'; allowed: s2p_drqv2, drqv2, s2p_sac, maple, svea"),
     ("--preset=huge", "unknown preset 'huge'; allowed: default, smoke"),
-    ("--num_envs=0", "--num_envs=0 must be an integer"),
+    ("--num_envs=0", "--train.num_envs=0 must be an integer"),
     ("--max_episode_steps=21", "not a multiple of the 2 env steps"),
-    ("--image_size=4", "--image_size=4 must be an integer in [8, 512]"),
-    ("--seed_updates=pmap", "--seed_updates='pmap'; allowed: vmap, map"),
-    ("--complete_dist_mm=0", "--complete_dist_mm=0.0 must be a number in [0.1, 10.0]"),
+    ("--image_size=4", "--env.image_size=4 must be an integer in [8, 512]"),
+    ("--seed_updates=pmap", "--train.seed_updates='pmap'; allowed: vmap, map, auto"),
+    ("--complete_dist_mm=0", "--reward.complete_dist_mm=0.0 must be a number in [0.1, 10.0]"),
 ])
 def test_bad_flags_one_line(flag, message, tmp_path):
     with pytest.raises(validate.UsageError) as e:
