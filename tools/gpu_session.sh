@@ -42,19 +42,22 @@ for s in $sections; do
       # PAPER_STOP=1 sends SIGTERM (each run checkpoints after its chunk) and packs their final state
       # (the last call: PAPER_PACK_AT a little under the budget_left_s that the previous reply's lease gave)
       # PAPER_WITH="sections": run once, right after the runs start, while they compile
-      # PAPER_UNTIL=F: each run stops (checkpointed) at F frames, breadth first; the call packs early when all have
+      # PAPER_UNTIL=F: each run stops (checkpointed) at F frames, breadth first; the call packs early when all have;
+      # then PAPER_RESUME=1 PAPER_UNTIL=60000 takes them on
       bg=/tmp/paper; mkdir -p "$bg"; call=$(( $(cat "$bg/.calls" 2>/dev/null || echo 0) + 1 )); echo $call > "$bg/.calls"
-      if [ ! -e "$bg/gpu_runs.out" ]; then
+      first=0; [ -e "$bg/gpu_runs.out" ] || first=1
+      # start on the first call; PAPER_RESUME=1 (no runs going) resumes them, e.g. to a larger PAPER_UNTIL
+      if [ $first = 1 ] || { [ "${PAPER_RESUME:-0}" = 1 ] && ! pgrep -f "tools/gpu_runs.py" > /dev/null; }; then
         paper_runs
-        python -c "import jax; jax.print_environment_info()" > "$bg/env_info.txt" 2>&1
+        [ $first = 1 ] && python -c "import jax; jax.print_environment_info()" > "$bg/env_info.txt" 2>&1
         echo "== paperbg: starting ${#runs[@]} runs ($(date +%T))"
         setsid nohup python tools/gpu_runs.py --out "$bg" --tag paper_final --commit "${COMMIT:-unknown}" \
-          --root "$bg/runs" --timeout 3000 --grace 120 ${PAPER_UNTIL:+--until_frames "$PAPER_UNTIL"} -- "${runs[@]}" \
-          > "$bg/gpu_runs.out" 2>&1 < /dev/null &
-        setsid nohup bash -c "while :; do nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used \
+          --root "$bg/runs" --resume --timeout 3000 --grace 120 ${PAPER_UNTIL:+--until_frames "$PAPER_UNTIL"} \
+          -- "${runs[@]}" >> "$bg/gpu_runs.out" 2>&1 < /dev/null &
+        [ $first = 1 ] && setsid nohup bash -c "while :; do nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used \
           --format=csv,noheader >> $bg/gpu_util.csv; sleep 10; done" > /dev/null 2>&1 < /dev/null &
         # PAPER_WITH: sections run in the runs' compile window (GPU idle, about 170 s), e.g. cmdbuf
-        [ -n "${PAPER_WITH:-}" ] && bash tools/gpu_session.sh $PAPER_WITH 2>&1 | tee "$out/paper_with.txt"
+        [ $first = 1 ] && [ -n "${PAPER_WITH:-}" ] && bash tools/gpu_session.sh $PAPER_WITH 2>&1 | tee "$out/paper_with.txt"
       fi
       if [ "${PAPER_STOP:-0}" = 1 ]; then
         sleep $(( ${PAPER_PACK_AT:-400} - SECONDS > 0 ? ${PAPER_PACK_AT:-400} - SECONDS : 0 ))
