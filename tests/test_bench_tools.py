@@ -246,3 +246,43 @@ def test_gpu_runs_snapshot_packs_runs_still_going_and_finished_ones(tmp_path):
     with tarfile.open(out / "snap.tar.gz") as tar:
         names = set(tar.getnames())
     assert {"going/metrics.jsonl", "going/run.json", "done/run.json", "done/log_tail.txt"} <= names
+
+
+def test_gpu_runs_next_wave_waits_for_the_compiles_of_the_one_before(tmp_path):
+    """`--wave`: a wave starts once each run before it has logged 'compiled in' or ended."""
+    import subprocess
+    import sys
+    import time
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
+    import gpu_runs
+
+    logs = {n: open(tmp_path / f"{n}.log", "w") for n in ("slow", "crash")}
+    slow = subprocess.Popen(["bash", "-c", "sleep 1.5; echo 'compiled in 1 s'; sleep 30"], stdout=logs["slow"])
+    crash = subprocess.Popen(["bash", "-c", "exit 3"], stdout=logs["crash"])
+    t0, ended = time.time(), []
+    gpu_runs.wait_compiled([("slow", slow, t0, logs["slow"]), ("crash", crash, t0, logs["crash"])],
+                           deadline=t0 + 20, poll=0.1, on_exit=lambda name, proc, wall: ended.append(name))
+    waited = time.time() - t0
+    assert 1.4 < waited < 10 and ended == ["crash"] and slow.poll() is None
+    t1 = time.time()
+    gpu_runs.wait_compiled([("never", subprocess.Popen(["sleep", "30"]), t1, logs["crash"])],
+                           deadline=t1 + 0.5, poll=0.1)
+    assert time.time() - t1 < 5                                                  # the deadline holds
+    slow.kill()
+
+
+def test_mps_ab_keeps_mps_only_when_every_bench_gained(tmp_path, capsys):
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
+    import mps_ab
+
+    for mode, ms in (("slice", (8.0, 4.0)), ("mps", (6.0, 3.6))):
+        for i, m in enumerate(ms, 1):
+            (tmp_path / f"{mode}_{i}.json").write_text(json.dumps([{"agent": "s2p", "ms": m}]))
+    assert mps_ab.main([str(tmp_path), "1.1"]) == 0                            # 12 / 9.6 = 1.25
+    assert "gain (sum of time-sliced ms / sum of MPS ms): 1.250" in capsys.readouterr().out
+    assert mps_ab.main([str(tmp_path), "1.3"]) == 1
+    (tmp_path / "mps_2.json").unlink()                                          # a bench that failed
+    assert mps_ab.main([str(tmp_path), "1.0"]) == 1

@@ -270,6 +270,11 @@ def main(argv=None):
     p.add_argument("--until_frames", type=int, default=None,
                    help="breadth first: stop each run (checkpointed, resumable) at the first chunk that "
                         "reaches this many frames; runs already there are not started [default: the runs' budget]")
+    p.add_argument("--wave", type=int, default=0,
+                   help="start the runs in waves of this many: a wave starts once every run of the one "
+                        "before has logged 'compiled in' (or ended), so that runs differing only in data, "
+                        "e.g. the seed, load the programs from the compilation cache instead of compiling "
+                        "them again on the same cores [default: 0, all at once]")
     p.add_argument("runs", nargs="+", help="experiments.run flags of each run, one string per run")
     a = p.parse_args(argv)
     date = datetime.date.today().isoformat()
@@ -278,10 +283,17 @@ def main(argv=None):
               "code_digest": code_digest(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")),
               "compile_cache_files_at_start": sum(len(f) for _, _, f in os.walk(cache))
               if os.path.isdir(cache) else 0, "runs": []}
+    if a.wave < 0:
+        p.error(f"--wave={a.wave}: must be >= 0 (0 starts every run at once)")
     procs = []
     env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
     os.makedirs(a.root, exist_ok=True)
-    for spec in a.runs:
+    t_start = time.time()
+    for i, spec in enumerate(a.runs):
+        if a.wave and i and i % a.wave == 0:
+            _write_launch(a.root, launch)
+            wait_compiled(procs[-a.wave:], deadline=t_start + a.timeout,
+                          on_exit=lambda name, proc, wall: write_rc(a.root, name, proc.returncode, wall))
         args = shlex.split(spec)
         name = run_name(args, date)
         if any(name == r["name"] for r in launch["runs"]):   # same task/method/seeds twice: number them
@@ -302,14 +314,39 @@ def main(argv=None):
         procs.append((name, proc, time.time(), log))
         launch["runs"].append({"name": name, "logdir": logdir, "args": args, "log": log_path,
                                "t0": procs[-1][2], "pid": proc.pid, "resumed": "--resume" in cmd})
-    with open(os.path.join(a.root, "launch.json"), "w") as fh:
-        json.dump(launch, fh, indent=1)
-    walls = wait_all([(name, proc, t0) for name, proc, t0, _ in procs], a.timeout, a.grace,
+    _write_launch(a.root, launch)
+    walls = wait_all([(name, proc, t0) for name, proc, t0, _ in procs],
+                     max(0.0, a.timeout - (time.time() - t_start)), a.grace,
                      on_exit=lambda name, proc, wall: write_rc(a.root, name, proc.returncode, wall))
     for *_, log in procs:
         log.close()
     pack(os.path.join(a.out, f"{a.tag}.tar.gz"), launch,
          {name: (proc.returncode, walls[name]) for name, proc, _, _ in procs})
+
+
+def _write_launch(root: str, launch: dict) -> None:
+    """launch.json: what `--snapshot` packs (rewritten as each wave starts)."""
+    with open(os.path.join(root, "launch.json"), "w") as fh:
+        json.dump(launch, fh, indent=1)
+
+
+def wait_compiled(procs, deadline: float, poll: float = 2.0, on_exit=None) -> None:
+    """Wait until every (name, Popen, t0, log) run has logged 'compiled in' or ended
+    (`on_exit` is told of those that ended), or until `deadline`."""
+    waiting = list(procs)
+    while waiting and time.time() < deadline:
+        for item in list(waiting):
+            name, proc, t0, log = item
+            if proc.poll() is not None:
+                if on_exit is not None:
+                    on_exit(name, proc, time.time() - t0)
+                waiting.remove(item)
+                continue
+            with open(log.name, errors="replace") as fh:
+                if "compiled in" in fh.read():
+                    waiting.remove(item)
+        if waiting:
+            time.sleep(poll)
 
 
 def write_rc(root: str, name: str, returncode: int, wall: float) -> None:

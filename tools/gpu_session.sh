@@ -2,7 +2,7 @@
 # One device call: scripted-policy success on all tasks (compile-bound, run in
 # parallel), then the timing benchmarks one at a time. Usage on the device:
 #   bash tools/gpu_session.sh [sections...]   (default: oracle learner train)
-# sections: paper paperbg cmdbuf oracle learner variants convs one queue learnerprof quick control seedpick seedprof pair train seeds sweep
+# sections: paper paperbg cmdbuf mps oracle learner variants convs one queue learnerprof quick control seedpick seedprof pair train seeds sweep
 # Wheels, once per checkout: bash tools/device_wheels.sh (then carry [".whl"]).
 # (seedpick before pair or seeds: they run their seeds in the learner mode it found fastest;
 #  without it pair uses --seed_updates=auto, i.e. map on one GPU)
@@ -20,9 +20,10 @@ run1() {  # run1 METHOD SEED TAG END: a 1-seed run on RUN_TASK with RUN_ARGS, st
     --timeout $(($4 - SECONDS)) --grace 25 -- \
     "--task=${RUN_TASK:-x_shape} --method=$1 --seed=$2 --eval_every=5000 ${RUN_ARGS:---reach_orientation_scale=2}"
 }
-paper_runs() {  # sets runs: issue 23's runs, PAPER_TASKS x PAPER_SEEDS x (S2P-DrQ-v2, DrQ-v2), the paper's reward; PAPER_METHODS narrows the methods
+paper_runs() {  # sets runs: issue 23's runs, PAPER_SEEDS x PAPER_TASKS x (S2P-DrQ-v2, DrQ-v2), the paper's reward, seed
+  # outermost (a wave of one seed's runs fills the compilation cache for the next seed's); PAPER_METHODS narrows the methods
   runs=()
-  for t in ${PAPER_TASKS:-x_shape v_shape trapezoid}; do for sd in ${PAPER_SEEDS:-0}; do for m in ${PAPER_METHODS:-s2p_drqv2 drqv2}; do
+  for sd in ${PAPER_SEEDS:-0}; do for t in ${PAPER_TASKS:-x_shape v_shape trapezoid}; do for m in ${PAPER_METHODS:-s2p_drqv2 drqv2}; do
     runs+=("--task=$t --method=$m --seed=$sd --frames=60000 --eval_every=5000 --eval_episodes=20")
   done; done; done
 }
@@ -44,20 +45,27 @@ for s in $sections; do
       # PAPER_WITH="sections": run once, right after the runs start, while they compile
       # PAPER_UNTIL=F: each run stops (checkpointed) at F frames, breadth first; the call packs early when all have;
       # then PAPER_RESUME=1 PAPER_UNTIL=60000 takes them on
+      # PAPER_FIRST="sections": run once before the runs start, on the idle GPU (e.g. mps, which leaves CUDA MPS on
+      # for the runs when it gained); PAPER_WAVE=N: the runs start N at a time, each wave once the one before has
+      # compiled (gpu_runs.py --wave), e.g. 6 = one seed's runs, so the next seed's load the compiled programs
+      # sections' files: OUT/paper_bench.tar.gz
       bg=/tmp/paper; mkdir -p "$bg"; call=$(( $(cat "$bg/.calls" 2>/dev/null || echo 0) + 1 )); echo $call > "$bg/.calls"
       first=0; [ -e "$bg/gpu_runs.out" ] || first=1
       # start on the first call; PAPER_RESUME=1 (no runs going) resumes them, e.g. to a larger PAPER_UNTIL
       if [ $first = 1 ] || { [ "${PAPER_RESUME:-0}" = 1 ] && ! pgrep -f "tools/gpu_runs.py" > /dev/null; }; then
         paper_runs
         [ $first = 1 ] && python -c "import jax; jax.print_environment_info()" > "$bg/env_info.txt" 2>&1
+        mkdir -p "$bg/bench"
+        [ $first = 1 ] && [ -n "${PAPER_FIRST:-}" ] && BENCH_OUT="$bg/bench" bash tools/gpu_session.sh $PAPER_FIRST 2>&1 | tee "$bg/bench/paper_first.txt"
         echo "== paperbg: starting ${#runs[@]} runs ($(date +%T))"
         setsid nohup python tools/gpu_runs.py --out "$bg" --tag paper_final --commit "${COMMIT:-unknown}" \
-          --root "$bg/runs" --resume --timeout 3000 --grace 120 ${PAPER_UNTIL:+--until_frames "$PAPER_UNTIL"} \
+          --root "$bg/runs" --resume --timeout 3000 --grace 120 ${PAPER_UNTIL:+--until_frames "$PAPER_UNTIL"} --wave "${PAPER_WAVE:-0}" \
           -- "${runs[@]}" >> "$bg/gpu_runs.out" 2>&1 < /dev/null &
         [ $first = 1 ] && setsid nohup bash -c "while :; do nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used \
           --format=csv,noheader >> $bg/gpu_util.csv; sleep 10; done" > /dev/null 2>&1 < /dev/null &
         # PAPER_WITH: sections run in the runs' compile window (GPU idle, about 170 s), e.g. cmdbuf
-        [ $first = 1 ] && [ -n "${PAPER_WITH:-}" ] && bash tools/gpu_session.sh $PAPER_WITH 2>&1 | tee "$out/paper_with.txt"
+        [ $first = 1 ] && [ -n "${PAPER_WITH:-}" ] && BENCH_OUT="$bg/bench" bash tools/gpu_session.sh $PAPER_WITH 2>&1 | tee "$bg/bench/paper_with.txt"
+        [ -n "$(ls "$bg/bench")" ] && tar -czf "$out/paper_bench.tar.gz" -C "$bg" bench
       fi
       if [ "${PAPER_STOP:-0}" = 1 ]; then
         sleep $(( ${PAPER_PACK_AT:-400} - SECONDS > 0 ? ${PAPER_PACK_AT:-400} - SECONDS : 0 ))
@@ -72,12 +80,28 @@ for s in $sections; do
       fi
       cp "$bg/gpu_util.csv" "$bg/gpu_runs.out" "$bg/env_info.txt" "$out/" 2>/dev/null; tail -3 "$bg/gpu_util.csv" ;;
     cmdbuf)  # issue 24: S2P update (128 per scan, the loop's count) under XLA's command-buffer settings
+      # (CMDBUF_WITH_OFF=0 skips the third, command buffers off)
       i=0; for f in "" "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
-               "--xla_gpu_enable_command_buffer="; do
+               $([ "${CMDBUF_WITH_OFF:-1}" = 1 ] && echo "--xla_gpu_enable_command_buffer="); do
         i=$((i + 1)); echo "== learner, XLA_FLAGS='$f' ($(date +%T))"
         XLA_FLAGS="$f" XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 150 python -m experiments.bench learner \
-          --agents s2p --updates 128 --no_flops 2>&1 | grep -v warp | tee "$out/cmdbuf_$i.txt" | tail -4
+          --agents s2p --updates 128 --no_flops 2>&1 | grep -v warp | tee "${BENCH_OUT:-$out}/cmdbuf_$i.txt" | tail -4
       done; echo "== cmdbuf done ($(date +%T))" ;;
+    mps)  # issue 24: MPS_K learner benches at once (S2P and DrQ-v2 alternating, 128 updates a scan, as the
+      # paper runs share a GPU), time-sliced, then under CUDA MPS (kernels of several processes at once); MPS stays
+      # on for what follows (paperbg's runs) when the benches together gained MPS_GAIN or more (tools/mps_ab.py)
+      mdir=${BENCH_OUT:-$out}/mps; mkdir -p "$mdir"
+      mps_benches() {
+        for i in $(seq 1 ${MPS_K:-4}); do a=$([ $((i % 2)) = 1 ] && echo s2p || echo drqv2)
+          XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 150 python -m experiments.bench learner --agents $a --updates 128 \
+            --repeats $(( ${MPS_REPEATS:-12} * (i % 2 ? 1 : 2) )) --no_flops --json "$mdir/$1_$i.json" > "$mdir/$1_$i.txt" 2>&1 &
+        done; wait; }
+      echo "== mps: ${MPS_K:-4} benches time-sliced ($(date +%T))"; mps_benches slice
+      if command -v nvidia-cuda-mps-control > /dev/null && nvidia-cuda-mps-control -d; then
+        echo "== mps: ${MPS_K:-4} benches under MPS ($(date +%T))"; mps_benches mps
+      else echo "== mps: nvidia-cuda-mps-control missing or failed"; fi
+      python tools/mps_ab.py "$mdir" "${MPS_GAIN:-1.1}" || { echo quit | nvidia-cuda-mps-control 2>/dev/null; sleep 2; }
+      echo "== mps done ($(date +%T))" ;;
     oracle)
       echo "== oracle (scripted policy, s2p scheme, 100 episodes per task)"
       for t in square rectangle horizontal vertical triangle trapezoid rhombus x_shape v_shape rj45; do
