@@ -21,11 +21,14 @@ run1() {  # run1 METHOD SEED TAG END: a 1-seed run on RUN_TASK with RUN_ARGS, st
     "--task=${RUN_TASK:-x_shape} --method=$1 --seed=$2 --eval_every=5000 ${RUN_ARGS:---reach_orientation_scale=2}"
 }
 paper_runs() {  # sets runs: issue 23's runs, PAPER_SEEDS x PAPER_TASKS x (S2P-DrQ-v2, DrQ-v2), the paper's reward, seed
-  # outermost (a wave of one seed's runs fills the compilation cache for the next seed's); PAPER_METHODS narrows the methods
+  # outermost (a wave of one seed's runs fills the compilation cache for the next seed's); PAPER_METHODS narrows the methods,
+  # PAPER_MAX keeps the first N runs
   runs=()
   for sd in ${PAPER_SEEDS:-0}; do for t in ${PAPER_TASKS:-x_shape v_shape trapezoid}; do for m in ${PAPER_METHODS:-s2p_drqv2 drqv2}; do
     runs+=("--task=$t --method=$m --seed=$sd --frames=60000 --eval_every=5000 --eval_episodes=20")
   done; done; done
+  [ -n "${PAPER_MAX:-}" ] && runs=("${runs[@]:0:$PAPER_MAX}")   # the first PAPER_MAX of them (a short budget)
+  return 0
 }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 for s in $sections; do
