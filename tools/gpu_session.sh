@@ -2,7 +2,7 @@
 # One device call: scripted-policy success on all tasks (compile-bound, run in
 # parallel), then the timing benchmarks one at a time. Usage on the device:
 #   bash tools/gpu_session.sh [sections...]   (default: oracle learner train)
-# sections: paper paperbg cmdbuf mps oracle learner variants convs one queue learnerprof quick control seedpick seedprof pair train seeds sweep
+# sections: paper paperbg coldstart cmdbuf mps oracle learner variants convs one queue learnerprof quick control seedpick seedprof pair train seeds sweep
 # Wheels, once per checkout: bash tools/device_wheels.sh (then carry [".whl"]).
 # (seedpick before pair or seeds: they run their seeds in the learner mode it found fastest;
 #  without it pair uses --seed_updates=auto, i.e. map on one GPU)
@@ -90,6 +90,14 @@ for s in $sections; do
         XLA_FLAGS="$f" XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 150 python -m experiments.bench learner \
           --agents s2p --updates 128 --no_flops 2>&1 | grep -v warp | tee "${BENCH_OUT:-$out}/cmdbuf_$i.txt" | tail -4
       done; echo "== cmdbuf done ($(date +%T))" ;;
+    coldstart)  # issue 24: the paper's S2P run on x_shape with an empty compilation cache, stopped after its first
+      # chunk (its log: per-program trace / compile s on this device), COLDSTART_WITH sections in its compile window
+      bo=${BENCH_OUT:-$out}; rm -rf /tmp/coldstart; echo "== coldstart ($(date +%T))"
+      S2P_JAX_CACHE=/tmp/coldstart/cache XLA_PYTHON_CLIENT_PREALLOCATE=false python -m experiments.run --task=x_shape \
+        --method=s2p_drqv2 --frames=60000 --eval_every=5000 --eval_episodes=20 --logdir=/tmp/coldstart/run --no_progress \
+        --stop_after_chunks=1 > "$bo/coldstart.txt" 2>&1 &
+      cs=$!; [ -n "${COLDSTART_WITH:-}" ] && bash tools/gpu_session.sh $COLDSTART_WITH
+      wait $cs; echo "rc $?"; grep -v warp "$bo/coldstart.txt" | tail -12; echo "== coldstart done ($(date +%T))" ;;
     mps)  # issue 24: MPS_K learner benches at once (S2P and DrQ-v2 alternating, 128 updates a scan, as the
       # paper runs share a GPU), time-sliced, then under CUDA MPS (kernels of several processes at once); MPS stays
       # on for what follows (paperbg's runs) when the benches together gained MPS_GAIN or more (tools/mps_ab.py)
