@@ -21,7 +21,7 @@ run1() {  # run1 METHOD SEED TAG END: a 1-seed run on RUN_TASK with RUN_ARGS, st
     "--task=${RUN_TASK:-x_shape} --method=$1 --seed=$2 --eval_every=5000 ${RUN_ARGS:---reach_orientation_scale=2}"
 }
 paper_runs() {  # sets runs: issue 23's runs, PAPER_SEEDS x PAPER_TASKS x (S2P-DrQ-v2, DrQ-v2), the paper's reward, seed
-  # outermost (a wave of one seed's runs fills the compilation cache for the next seed's); PAPER_METHODS narrows the methods,
+  # outermost (so a wave of one seed's runs can fill the compilation cache for the next seed's); PAPER_METHODS narrows the methods,
   # PAPER_MAX keeps the first N runs
   runs=()
   for sd in ${PAPER_SEEDS:-0}; do for t in ${PAPER_TASKS:-x_shape v_shape trapezoid}; do for m in ${PAPER_METHODS:-s2p_drqv2 drqv2}; do
@@ -50,7 +50,7 @@ for s in $sections; do
       # then PAPER_RESUME=1 PAPER_UNTIL=60000 takes them on
       # PAPER_FIRST="sections": run once before the runs start, on the idle GPU (e.g. mps, which leaves CUDA MPS on
       # for the runs when it gained); PAPER_WAVE=N: the runs start N at a time, each wave once the one before has
-      # compiled (gpu_runs.py --wave), e.g. 6 = one seed's runs, so the next seed's load the compiled programs
+      # compiled (gpu_runs.py --wave), e.g. 6 = one seed's runs, so the next seed's can load the programs from the cache
       # sections' files: OUT/paper_bench.tar.gz
       bg=/tmp/paper; mkdir -p "$bg"; call=$(( $(cat "$bg/.calls" 2>/dev/null || echo 0) + 1 )); echo $call > "$bg/.calls"
       first=0; [ -e "$bg/gpu_runs.out" ] || first=1
