@@ -261,10 +261,12 @@ def test_gpu_runs_next_wave_waits_for_the_compiles_of_the_one_before(tmp_path):
     slow = subprocess.Popen(["bash", "-c", "sleep 1.5; echo 'compiled in 1 s'; sleep 30"], stdout=logs["slow"])
     crash = subprocess.Popen(["bash", "-c", "exit 3"], stdout=logs["crash"])
     t0, ended = time.time(), []
-    gpu_runs.wait_compiled([("slow", slow, t0, logs["slow"]), ("crash", crash, t0, logs["crash"])],
-                           deadline=t0 + 20, poll=0.1, on_exit=lambda name, proc, wall: ended.append(name))
+    walls = gpu_runs.wait_compiled([("slow", slow, t0, logs["slow"]), ("crash", crash, t0, logs["crash"])],
+                                   deadline=t0 + 20, poll=0.1, on_exit=lambda name, proc, wall: ended.append(name))
     waited = time.time() - t0
     assert 1.4 < waited < 10 and ended == ["crash"] and slow.poll() is None
+    assert list(walls) == ["crash"] and walls["crash"] < 1.0                    # its wall when it ended
+    assert gpu_runs.wait_all([("crash", crash, t0)], timeout=5, grace=1, walls=walls) == walls
     t1 = time.time()
     gpu_runs.wait_compiled([("never", subprocess.Popen(["sleep", "30"]), t1, logs["crash"])],
                            deadline=t1 + 0.5, poll=0.1)

@@ -144,15 +144,17 @@ def chunks_until(logdir: str, frames: int, frames_per_chunk: int = 2560) -> int:
     return max(0, -(-frames // frames_per_chunk) - done)
 
 
-def wait_all(procs, timeout: float, grace: float, poll: float = 1.0, on_exit=None) -> dict[str, float]:
+def wait_all(procs, timeout: float, grace: float, poll: float = 1.0, on_exit=None,
+             walls: dict[str, float] | None = None) -> dict[str, float]:
     """Wait for (name, Popen, t0) runs; SIGTERM at `timeout`, SIGKILL `grace` s later.
 
     run.py checkpoints after the chunk it is in when SIGTERM comes; a chunk
     (or a compile) longer than the grace is killed so the caller can still pack
-    what was written before the device call's own limit. Returns wall seconds.
+    what was written before the device call's own limit. Returns wall seconds
+    (`walls`: those of runs already seen to end, e.g. by `wait_compiled`).
     """
     deadline, kill_at = time.time() + timeout, float("inf")
-    walls: dict[str, float] = {}
+    walls = dict(walls or {})
     while len(walls) < len(procs):
         for name, proc, t0 in procs:
             if name not in walls and proc.poll() is not None:
@@ -273,27 +275,27 @@ def main(argv=None):
     p.add_argument("--wave", type=int, default=0,
                    help="start the runs in waves of this many: a wave starts once every run of the one "
                         "before has logged 'compiled in' (or ended), so that runs differing only in data, "
-                        "e.g. the seed, load the programs from the compilation cache instead of compiling "
+                        "e.g. the seed, can load the programs from the compilation cache instead of compiling "
                         "them again on the same cores [default: 0, all at once]")
     p.add_argument("runs", nargs="+", help="experiments.run flags of each run, one string per run")
     a = p.parse_args(argv)
+    if a.wave < 0:
+        p.error(f"--wave={a.wave}: must be >= 0 (0 starts every run at once)")
     date = datetime.date.today().isoformat()
     cache = compile_cache.cache_dir()
     launch = {"commit": a.commit, "device": _device(), "date": date,
               "code_digest": code_digest(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")),
               "compile_cache_files_at_start": sum(len(f) for _, _, f in os.walk(cache))
               if os.path.isdir(cache) else 0, "runs": []}
-    if a.wave < 0:
-        p.error(f"--wave={a.wave}: must be >= 0 (0 starts every run at once)")
-    procs = []
+    procs, walls = [], {}
+    record_rc = lambda name, proc, wall: write_rc(a.root, name, proc.returncode, wall)  # noqa: E731
     env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", PYTHONUNBUFFERED="1")
     os.makedirs(a.root, exist_ok=True)
     t_start = time.time()
     for i, spec in enumerate(a.runs):
         if a.wave and i and i % a.wave == 0:
             _write_launch(a.root, launch)
-            wait_compiled(procs[-a.wave:], deadline=t_start + a.timeout,
-                          on_exit=lambda name, proc, wall: write_rc(a.root, name, proc.returncode, wall))
+            walls.update(wait_compiled(procs[-a.wave:], deadline=t_start + a.timeout, on_exit=record_rc))
         args = shlex.split(spec)
         name = run_name(args, date)
         if any(name == r["name"] for r in launch["runs"]):   # same task/method/seeds twice: number them
@@ -316,8 +318,7 @@ def main(argv=None):
                                "t0": procs[-1][2], "pid": proc.pid, "resumed": "--resume" in cmd})
     _write_launch(a.root, launch)
     walls = wait_all([(name, proc, t0) for name, proc, t0, _ in procs],
-                     max(0.0, a.timeout - (time.time() - t_start)), a.grace,
-                     on_exit=lambda name, proc, wall: write_rc(a.root, name, proc.returncode, wall))
+                     max(0.0, a.timeout - (time.time() - t_start)), a.grace, on_exit=record_rc, walls=walls)
     for *_, log in procs:
         log.close()
     pack(os.path.join(a.out, f"{a.tag}.tar.gz"), launch,
@@ -330,16 +331,17 @@ def _write_launch(root: str, launch: dict) -> None:
         json.dump(launch, fh, indent=1)
 
 
-def wait_compiled(procs, deadline: float, poll: float = 2.0, on_exit=None) -> None:
-    """Wait until every (name, Popen, t0, log) run has logged 'compiled in' or ended
-    (`on_exit` is told of those that ended), or until `deadline`."""
-    waiting = list(procs)
+def wait_compiled(procs, deadline: float, poll: float = 2.0, on_exit=None) -> dict[str, float]:
+    """Wait until every (name, Popen, t0, log) run has logged 'compiled in' or ended, or
+    until `deadline`. Returns the wall seconds of those that ended (`on_exit` is told of each)."""
+    waiting, ended = list(procs), {}
     while waiting and time.time() < deadline:
         for item in list(waiting):
             name, proc, t0, log = item
             if proc.poll() is not None:
+                ended[name] = time.time() - t0
                 if on_exit is not None:
-                    on_exit(name, proc, time.time() - t0)
+                    on_exit(name, proc, ended[name])
                 waiting.remove(item)
                 continue
             with open(log.name, errors="replace") as fh:
@@ -347,6 +349,7 @@ def wait_compiled(procs, deadline: float, poll: float = 2.0, on_exit=None) -> No
                     waiting.remove(item)
         if waiting:
             time.sleep(poll)
+    return ended
 
 
 def write_rc(root: str, name: str, returncode: int, wall: float) -> None:
