@@ -23,7 +23,9 @@ echo "fresh test environment $venv: $(( $(date +%s) - t0 )) s" \
      "jax $("$venv/bin/python" -c 'import jax; print(jax.__version__)'))"
 # tests/conftest.py selects OSMesa (MUJOCO_GL, PYOPENGL_PLATFORM) for every pytest run.
 set +e
-"$venv/bin/python" -m pytest "$@"
+# Two workers, one test file each at a time (module fixtures stay shared): the suite is
+# mostly single-threaded tracing and XLA compiles, so two cores run it in about 2/3 the time.
+"$venv/bin/python" -m pytest -n "${S2P_JAX_TEST_WORKERS:-2}" --dist loadfile "$@"
 rc=$?
 set -e
 if [ "$rc" -eq 5 ]; then echo "error: pytest collected no tests" >&2; exit 1; fi
