@@ -11,9 +11,8 @@
   </visual>
 
   <asset>
-    <mesh name="peg_0_mesh" vertex="-0.02 -0.00599538 0 0.02 -0.00599538 0 0.0125 0.00699461 0 -0.0125 0.00699461 0 -0.02 -0.00599538 0.03 0.02 -0.00599538 0.03 0.0125 0.00699461 0.03 -0.0125 0.00699461 0.03" maxhullvert="16"/>
-    <mesh name="hole_wall_1_mesh" vertex="-0.0221651 -0.00724539 -0.025 -0.0132217 0.00824462 -0.025 -0.0132217 0.08 -0.025 -0.0221651 0.08 -0.025 -0.0221651 -0.00724539 0 -0.0132217 0.00824462 0 -0.0132217 0.08 0 -0.0221651 0.08 0" maxhullvert="16"/>
-    <mesh name="hole_wall_4_mesh" vertex="0.0132217 0.00824462 -0.025 0.0221651 -0.00724539 -0.025 0.0221651 0.08 -0.025 0.0132217 0.08 -0.025 0.0132217 0.00824462 0 0.0221651 -0.00724539 0 0.0221651 0.08 0 0.0132217 0.08 0" maxhullvert="16"/>
+    <mesh name="peg_0_mesh" vertex="-0.02 -0.006495 -0.015 0.02 -0.006495 -0.015 0.0125 0.006495 -0.015 -0.0125 0.006495 -0.015 -0.02 -0.006495 0.015 0.02 -0.006495 0.015 0.0125 0.006495 0.015 -0.0125 0.006495 0.015" maxhullvert="16"/>
+    <mesh name="hole_wall_1_mesh" vertex="-0.00447171 -0.0474952 -0.0125 0.00447171 -0.0320052 -0.0125 0.00447171 0.0397502 -0.0125 -0.00447171 0.0397502 -0.0125 -0.00447171 -0.0474952 0.0125 0.00447171 -0.0320052 0.0125 0.00447171 0.0397502 0.0125 -0.00447171 0.0397502 0.0125" maxhullvert="16"/>
   </asset>
 
   <worldbody>
@@ -64,7 +63,7 @@
                       <camera name="wrist_cam" quat="-0.131024 0.359554 0.868041 -0.316321" pos="-0.068 -0.068 0.12" fovy="42"/>
                       <body name="peg" pos="0 0 0.199427" quat="0 1 0 0">
                         <inertial pos="0 0 0.015" mass="0.05" diaginertia="1e-05 1e-05 1e-05"/>
-                        <geom name="peg_0" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.2 0.45 0.85 1" mesh="peg_0_mesh"/>
+                        <geom name="peg_0" pos="0 0.000499615 0.015" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.2 0.45 0.85 1" mesh="peg_0_mesh"/>
                         <site name="peg_tip" group="4"/>
                       </body>
                     </body>
@@ -78,10 +77,10 @@
     </body>
     <body name="fixture" pos="0.6 0 0.05">
       <geom name="hole_wall_0" size="0.0289175 0.08 0.0125" pos="-0.0510825 0 -0.0125" type="box" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1"/>
-      <geom name="hole_wall_1" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_1_mesh"/>
+      <geom name="hole_wall_1" pos="-0.0176934 0.0402498 -0.0125" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_1_mesh"/>
       <geom name="hole_wall_2" size="0.0221651 0.0363773 0.0125" pos="0 -0.0436227 -0.0125" type="box" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1"/>
       <geom name="hole_wall_3" size="0.0132217 0.0358777 0.0125" pos="0 0.0441223 -0.0125" type="box" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1"/>
-      <geom name="hole_wall_4" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_4_mesh"/>
+      <geom name="hole_wall_4" pos="0.0176934 0.0402498 -0.0125" quat="0 0 1 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_1_mesh"/>
       <geom name="hole_wall_5" size="0.0289175 0.08 0.0125" pos="0.0510825 0 -0.0125" type="box" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1"/>
       <geom name="fixture_floor" size="0.08 0.08 0.0125" pos="0 0 -0.0375" type="box" contype="0" conaffinity="0" rgba="0.45 0.4 0.35 1"/>
       <site name="hole_top" group="4"/>

@@ -11,9 +11,8 @@
   </visual>
 
   <asset>
-    <mesh name="peg_0_mesh" vertex="-0.015 -0.00866025 0 0.015 -0.00866025 0 0 0.0173205 0 -0.015 -0.00866025 0.03 0.015 -0.00866025 0.03 0 0.0173205 0.03" maxhullvert="16"/>
-    <mesh name="hole_wall_1_mesh" vertex="-0.0171651 -0.00991025 -0.025 0 0.0198205 -0.025 0 0.08 -0.025 -0.0171651 0.08 -0.025 -0.0171651 -0.00991025 0 0 0.0198205 0 0 0.08 0 -0.0171651 0.08 0" maxhullvert="16"/>
-    <mesh name="hole_wall_3_mesh" vertex="0 0.0198205 -0.025 0.0171651 -0.00991025 -0.025 0.0171651 0.08 -0.025 0 0.08 -0.025 0 0.0198205 0 0.0171651 -0.00991025 0 0.0171651 0.08 0 0 0.08 0" maxhullvert="16"/>
+    <mesh name="peg_0_mesh" vertex="-0.015 -0.00866025 -0.015 0.015 -0.00866025 -0.015 0 0.0173205 -0.015 -0.015 -0.00866025 0.015 0.015 -0.00866025 0.015 0 0.0173205 0.015" maxhullvert="16"/>
+    <mesh name="hole_wall_1_mesh" vertex="-0.00858253 -0.0523878 -0.0125 0.00858253 -0.0226571 -0.0125 0.00858253 0.0375224 -0.0125 -0.00858253 0.0375224 -0.0125 -0.00858253 -0.0523878 0.0125 0.00858253 -0.0226571 0.0125 0.00858253 0.0375224 0.0125 -0.00858253 0.0375224 0.0125" maxhullvert="16"/>
   </asset>
 
   <worldbody>
@@ -64,7 +63,7 @@
                       <camera name="wrist_cam" quat="-0.131024 0.359554 0.868041 -0.316321" pos="-0.068 -0.068 0.12" fovy="42"/>
                       <body name="peg" pos="0 0 0.199427" quat="0 1 0 0">
                         <inertial pos="0 0 0.015" mass="0.05" diaginertia="1e-05 1e-05 1e-05"/>
-                        <geom name="peg_0" type="mesh" contype="0" conaffinity="0" rgba="0.2 0.45 0.85 1" mesh="peg_0_mesh"/>
+                        <geom name="peg_0" pos="0 0 0.015" type="mesh" contype="0" conaffinity="0" rgba="0.2 0.45 0.85 1" mesh="peg_0_mesh"/>
                         <site name="peg_tip" group="4"/>
                       </body>
                     </body>
@@ -78,9 +77,9 @@
     </body>
     <body name="fixture" pos="0.6 0 0.05">
       <geom name="hole_wall_0" size="0.0314175 0.08 0.0125" pos="-0.0485825 0 -0.0125" type="box" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1"/>
-      <geom name="hole_wall_1" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_1_mesh"/>
+      <geom name="hole_wall_1" pos="-0.00858253 0.0424776 -0.0125" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_1_mesh"/>
       <geom name="hole_wall_2" size="0.0171651 0.0350449 0.0125" pos="0 -0.0449551 -0.0125" type="box" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1"/>
-      <geom name="hole_wall_3" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_3_mesh"/>
+      <geom name="hole_wall_3" pos="0.00858253 0.0424776 -0.0125" quat="0 0 1 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_1_mesh"/>
       <geom name="hole_wall_4" size="0.0314175 0.08 0.0125" pos="0.0485825 0 -0.0125" type="box" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1"/>
       <geom name="fixture_floor" size="0.08 0.08 0.0125" pos="0 0 -0.0375" type="box" contype="0" conaffinity="0" rgba="0.45 0.4 0.35 1"/>
       <site name="hole_top" group="4"/>

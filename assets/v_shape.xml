@@ -11,13 +11,10 @@
   </visual>
 
   <asset>
-    <mesh name="peg_0_mesh" vertex="-0.02 0.0123805 0 0 -0.0222605 0 0 0.00173951 0 -0.00614359 0.0123805 0 -0.02 0.0123805 0.03 0 -0.0222605 0.03 0 0.00173951 0.03 -0.00614359 0.0123805 0.03" maxhullvert="16"/>
-    <mesh name="peg_1_mesh" vertex="0 -0.0222605 0 0.02 0.0123805 0 0.00614359 0.0123805 0 0 0.00173951 0 0 -0.0222605 0.03 0.02 0.0123805 0.03 0.00614359 0.0123805 0.03 0 0.00173951 0.03" maxhullvert="16"/>
-    <mesh name="hole_wall_2_mesh" vertex="-0.0221651 -0.08 -0.025 -0.00542191 -0.08 -0.025 -0.00542191 -0.0153695 -0.025 -0.0221651 0.0136305 -0.025 -0.0221651 -0.08 0 -0.00542191 -0.08 0 -0.00542191 -0.0153695 0 -0.0221651 0.0136305 0" maxhullvert="16"/>
-    <mesh name="hole_wall_3_mesh" vertex="-0.00542191 0.0136305 -0.025 0 0.00423951 -0.025 0.00542191 0.0136305 -0.025 0.00542191 0.08 -0.025 -0.00542191 0.08 -0.025 -0.00542191 0.0136305 0 0 0.00423951 0 0.00542191 0.0136305 0 0.00542191 0.08 0 -0.00542191 0.08 0" maxhullvert="16"/>
-    <mesh name="hole_wall_4_mesh" vertex="-0.00542191 -0.08 -0.025 0 -0.08 -0.025 0 -0.0247605 -0.025 -0.00542191 -0.0153695 -0.025 -0.00542191 -0.08 0 0 -0.08 0 0 -0.0247605 0 -0.00542191 -0.0153695 0" maxhullvert="16"/>
-    <mesh name="hole_wall_5_mesh" vertex="0 -0.08 -0.025 0.00542191 -0.08 -0.025 0.00542191 -0.0153695 -0.025 0 -0.0247605 -0.025 0 -0.08 0 0.00542191 -0.08 0 0.00542191 -0.0153695 0 0 -0.0247605 0" maxhullvert="16"/>
-    <mesh name="hole_wall_7_mesh" vertex="0.00542191 -0.08 -0.025 0.0221651 -0.08 -0.025 0.0221651 0.0136305 -0.025 0.00542191 -0.0153695 -0.025 0.00542191 -0.08 0 0.0221651 -0.08 0 0.0221651 0.0136305 0 0.00542191 -0.0153695 0" maxhullvert="16"/>
+    <mesh name="peg_0_mesh" vertex="-0.0134641 0.0113205 -0.015 0.0065359 -0.0233205 -0.015 0.0065359 0.000679492 -0.015 0.000392305 0.0113205 -0.015 -0.0134641 0.0113205 0.015 0.0065359 -0.0233205 0.015 0.0065359 0.000679492 0.015 0.000392305 0.0113205 0.015" maxhullvert="16"/>
+    <mesh name="hole_wall_2_mesh" vertex="-0.00837158 -0.0395653 -0.0125 0.00837158 -0.0395653 -0.0125 0.00837158 0.0250653 -0.0125 -0.00837158 0.0540653 -0.0125 -0.00837158 -0.0395653 0.0125 0.00837158 -0.0395653 0.0125 0.00837158 0.0250653 0.0125 -0.00837158 0.0540653 0.0125" maxhullvert="16"/>
+    <mesh name="hole_wall_3_mesh" vertex="-0.00542191 -0.0246696 -0.0125 0 -0.0340606 -0.0125 0.00542191 -0.0246696 -0.0125 0.00542191 0.0416999 -0.0125 -0.00542191 0.0416999 -0.0125 -0.00542191 -0.0246696 0.0125 0 -0.0340606 0.0125 0.00542191 -0.0246696 0.0125 0.00542191 0.0416999 0.0125 -0.00542191 0.0416999 0.0125" maxhullvert="16"/>
+    <mesh name="hole_wall_4_mesh" vertex="-0.00271095 -0.0299675 -0.0125 0.00271095 -0.0299675 -0.0125 0.00271095 0.025272 -0.0125 -0.00271095 0.034663 -0.0125 -0.00271095 -0.0299675 0.0125 0.00271095 -0.0299675 0.0125 0.00271095 0.025272 0.0125 -0.00271095 0.034663 0.0125" maxhullvert="16"/>
   </asset>
 
   <worldbody>
@@ -68,8 +65,8 @@
                       <camera name="wrist_cam" quat="-0.131024 0.359554 0.868041 -0.316321" pos="-0.068 -0.068 0.12" fovy="42"/>
                       <body name="peg" pos="0 0 0.199427" quat="0 1 0 0">
                         <inertial pos="0 0 0.015" mass="0.05" diaginertia="1e-05 1e-05 1e-05"/>
-                        <geom name="peg_0" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.2 0.45 0.85 1" mesh="peg_0_mesh"/>
-                        <geom name="peg_1" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.2 0.45 0.85 1" mesh="peg_1_mesh"/>
+                        <geom name="peg_0" pos="-0.0065359 0.00106002 0.015" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.2 0.45 0.85 1" mesh="peg_0_mesh"/>
+                        <geom name="peg_1" pos="0.0065359 0.00106002 0.015" quat="0 0 1 0" type="mesh" contype="0" conaffinity="0" rgba="0.2 0.45 0.85 1" mesh="peg_0_mesh"/>
                         <site name="peg_tip" group="4"/>
                       </body>
                     </body>
@@ -84,12 +81,12 @@
     <body name="fixture" pos="0.6 0 0.05">
       <geom name="hole_wall_0" size="0.0289175 0.08 0.0125" pos="-0.0510825 0 -0.0125" type="box" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1"/>
       <geom name="hole_wall_1" size="0.00837158 0.0331847 0.0125" pos="-0.0137935 0.0468153 -0.0125" type="box" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1"/>
-      <geom name="hole_wall_2" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_2_mesh"/>
-      <geom name="hole_wall_3" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_3_mesh"/>
-      <geom name="hole_wall_4" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_4_mesh"/>
-      <geom name="hole_wall_5" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_5_mesh"/>
+      <geom name="hole_wall_2" pos="-0.0137935 -0.0404347 -0.0125" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_2_mesh"/>
+      <geom name="hole_wall_3" pos="0 0.0383001 -0.0125" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_3_mesh"/>
+      <geom name="hole_wall_4" pos="-0.00271095 -0.0500325 -0.0125" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_4_mesh"/>
+      <geom name="hole_wall_5" pos="0.00271095 -0.0500325 -0.0125" quat="0 0 1 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_4_mesh"/>
       <geom name="hole_wall_6" size="0.00837158 0.0331847 0.0125" pos="0.0137935 0.0468153 -0.0125" type="box" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1"/>
-      <geom name="hole_wall_7" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_7_mesh"/>
+      <geom name="hole_wall_7" pos="0.0137935 -0.0404347 -0.0125" quat="0 0 1 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_2_mesh"/>
       <geom name="hole_wall_8" size="0.0289175 0.08 0.0125" pos="0.0510825 0 -0.0125" type="box" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1"/>
       <geom name="fixture_floor" size="0.08 0.08 0.0125" pos="0 0 -0.0375" type="box" contype="0" conaffinity="0" rgba="0.45 0.4 0.35 1"/>
       <site name="hole_top" group="4"/>

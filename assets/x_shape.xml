@@ -11,14 +11,9 @@
   </visual>
 
   <asset>
-    <mesh name="hole_wall_1_mesh" vertex="-0.0243952 0.0127279 -0.025 -0.0127279 0.0243952 -0.025 -0.0127279 0.08 -0.025 -0.0243952 0.08 -0.025 -0.0243952 0.0127279 0 -0.0127279 0.0243952 0 -0.0127279 0.08 0 -0.0243952 0.08 0" maxhullvert="16"/>
-    <mesh name="hole_wall_2_mesh" vertex="-0.0243952 -0.08 -0.025 -0.0127279 -0.08 -0.025 -0.0127279 -0.0243952 -0.025 -0.0243952 -0.0127279 -0.025 -0.0243952 -0.08 0 -0.0127279 -0.08 0 -0.0127279 -0.0243952 0 -0.0243952 -0.0127279 0" maxhullvert="16"/>
-    <mesh name="hole_wall_3_mesh" vertex="-0.0243952 -0.0127279 -0.025 -0.0116673 0 -0.025 -0.0243952 0.0127279 -0.025 -0.0243952 -0.0127279 0 -0.0116673 0 0 -0.0243952 0.0127279 0" maxhullvert="16"/>
-    <mesh name="hole_wall_4_mesh" vertex="-0.0127279 0.0243952 -0.025 0 0.0116673 -0.025 0.0127279 0.0243952 -0.025 0.0127279 0.08 -0.025 -0.0127279 0.08 -0.025 -0.0127279 0.0243952 0 0 0.0116673 0 0.0127279 0.0243952 0 0.0127279 0.08 0 -0.0127279 0.08 0" maxhullvert="16"/>
-    <mesh name="hole_wall_5_mesh" vertex="-0.0127279 -0.08 -0.025 0.0127279 -0.08 -0.025 0.0127279 -0.0243952 -0.025 0 -0.0116673 -0.025 -0.0127279 -0.0243952 -0.025 -0.0127279 -0.08 0 0.0127279 -0.08 0 0.0127279 -0.0243952 0 0 -0.0116673 0 -0.0127279 -0.0243952 0" maxhullvert="16"/>
-    <mesh name="hole_wall_6_mesh" vertex="0.0116673 0 -0.025 0.0243952 -0.0127279 -0.025 0.0243952 0.0127279 -0.025 0.0116673 0 0 0.0243952 -0.0127279 0 0.0243952 0.0127279 0" maxhullvert="16"/>
-    <mesh name="hole_wall_7_mesh" vertex="0.0127279 0.0243952 -0.025 0.0243952 0.0127279 -0.025 0.0243952 0.08 -0.025 0.0127279 0.08 -0.025 0.0127279 0.0243952 0 0.0243952 0.0127279 0 0.0243952 0.08 0 0.0127279 0.08 0" maxhullvert="16"/>
-    <mesh name="hole_wall_8_mesh" vertex="0.0127279 -0.08 -0.025 0.0243952 -0.08 -0.025 0.0243952 -0.0127279 -0.025 0.0127279 -0.0243952 -0.025 0.0127279 -0.08 0 0.0243952 -0.08 0 0.0243952 -0.0127279 0 0.0127279 -0.0243952 0" maxhullvert="16"/>
+    <mesh name="hole_wall_1_mesh" vertex="-0.00583363 -0.0365529 -0.0125 0.00583363 -0.0248856 -0.0125 0.00583363 0.0307192 -0.0125 -0.00583363 0.0307192 -0.0125 -0.00583363 -0.0365529 0.0125 0.00583363 -0.0248856 0.0125 0.00583363 0.0307192 0.0125 -0.00583363 0.0307192 0.0125" maxhullvert="16"/>
+    <mesh name="hole_wall_3_mesh" vertex="-0.00424264 -0.0127279 -0.0125 0.00848528 0 -0.0125 -0.00424264 0.0127279 -0.0125 -0.00424264 -0.0127279 0.0125 0.00848528 0 0.0125 -0.00424264 0.0127279 0.0125" maxhullvert="16"/>
+    <mesh name="hole_wall_4_mesh" vertex="-0.0127279 -0.0196963 -0.0125 0 -0.0324243 -0.0125 0.0127279 -0.0196963 -0.0125 0.0127279 0.0359085 -0.0125 -0.0127279 0.0359085 -0.0125 -0.0127279 -0.0196963 0.0125 0 -0.0324243 0.0125 0.0127279 -0.0196963 0.0125 0.0127279 0.0359085 0.0125 -0.0127279 0.0359085 0.0125" maxhullvert="16"/>
   </asset>
 
   <worldbody>
@@ -85,14 +80,14 @@
     </body>
     <body name="fixture" pos="0.6 0 0.05">
       <geom name="hole_wall_0" size="0.0278024 0.08 0.0125" pos="-0.0521976 0 -0.0125" type="box" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1"/>
-      <geom name="hole_wall_1" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_1_mesh"/>
-      <geom name="hole_wall_2" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_2_mesh"/>
-      <geom name="hole_wall_3" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_3_mesh"/>
-      <geom name="hole_wall_4" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_4_mesh"/>
-      <geom name="hole_wall_5" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_5_mesh"/>
-      <geom name="hole_wall_6" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_6_mesh"/>
-      <geom name="hole_wall_7" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_7_mesh"/>
-      <geom name="hole_wall_8" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_8_mesh"/>
+      <geom name="hole_wall_1" pos="-0.0185616 0.0492808 -0.0125" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_1_mesh"/>
+      <geom name="hole_wall_2" pos="-0.0185616 -0.0492808 -0.0125" quat="0 1 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_1_mesh"/>
+      <geom name="hole_wall_3" pos="-0.0201525 0 -0.0125" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_3_mesh"/>
+      <geom name="hole_wall_4" pos="0 0.0440915 -0.0125" quat="1 0 0 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_4_mesh"/>
+      <geom name="hole_wall_5" pos="0 -0.0440915 -0.0125" quat="0 0 0 1" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_4_mesh"/>
+      <geom name="hole_wall_6" pos="0.0201525 0 -0.0125" quat="0 0 0 1" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_3_mesh"/>
+      <geom name="hole_wall_7" pos="0.0185616 0.0492808 -0.0125" quat="0 0 1 0" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_1_mesh"/>
+      <geom name="hole_wall_8" pos="0.0185616 -0.0492808 -0.0125" quat="0 0 0 1" type="mesh" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1" mesh="hole_wall_1_mesh"/>
       <geom name="hole_wall_9" size="0.0278024 0.08 0.0125" pos="0.0521976 0 -0.0125" type="box" contype="0" conaffinity="0" rgba="0.75 0.72 0.65 1"/>
       <geom name="fixture_floor" size="0.08 0.08 0.0125" pos="0 0 -0.0375" type="box" contype="0" conaffinity="0" rgba="0.45 0.4 0.35 1"/>
       <site name="hole_top" group="4"/>

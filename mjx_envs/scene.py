@@ -139,18 +139,27 @@ def _yaw_quat(yaw: float) -> np.ndarray:
     return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
 
 
-def _add_prism(spec, body, name, prism: shapes.Prism, rgba, group=0):
-    """A convex prism as an MJX box if it is a rectangle, else a <=16-vertex mesh."""
+def _add_prism(spec, body, name, prism: shapes.Prism, rgba, meshes: list, group=0):
+    """A convex prism as an MJX box if it is a rectangle, else a <=16-vertex mesh, shared
+    with every congruent prism before it (`meshes`: (centred prism, mesh name) so far)."""
     as_box = prism.as_box()
     common = dict(name=name, rgba=rgba, group=group, contype=0, conaffinity=0)
     if as_box is not None:
         centre, half, yaw = as_box
         return body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, pos=centre, size=half,
                              quat=_yaw_quat(yaw), **common)
-    verts = prism.vertices()
-    mesh = spec.add_mesh(name=f"{name}_mesh", uservert=verts.ravel().tolist())
-    mesh.maxhullvert = shapes.MAX_MESH_VERTICES
-    return body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=mesh.name, **common)
+    for shape, mesh_name in meshes:
+        placed = shapes.placement(shape, prism)
+        if placed is not None:
+            break
+    else:
+        shape, mesh_name = shapes.centred(prism), f"{name}_mesh"
+        mesh = spec.add_mesh(name=mesh_name, uservert=shape.vertices().ravel().tolist())
+        mesh.maxhullvert = shapes.MAX_MESH_VERTICES
+        meshes.append((shape, mesh_name))
+        placed = shapes.placement(shape, prism)
+    pos, quat = placed
+    return body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=mesh_name, pos=pos, quat=quat, **common)
 
 
 def _look_at_quat(pos, target, up=(0.0, 0.0, -1.0)) -> np.ndarray:
@@ -303,15 +312,16 @@ def build_spec(config: SceneConfig) -> tuple[mujoco.MjSpec, shapes.TaskGeometry]
     peg.ipos = (0, 0, shapes.PEG_HEIGHT / 2)
     peg.inertia = (1e-5, 1e-5, 1e-5)
     peg.explicitinertial = True
+    meshes = []   # (centred prism, mesh name): congruent pieces share a mesh
     for i, piece in enumerate(geom.peg):
-        _add_prism(spec, peg, f"peg_{i}", piece, COLORS["peg"])
+        _add_prism(spec, peg, f"peg_{i}", piece, COLORS["peg"], meshes)
     peg.add_site(name="peg_tip", pos=(0, 0, 0), group=SITE_GROUP)
 
     # --- fixture: hole walls, floor; top surface at FIXTURE_HEIGHT ---
     fixture = world.add_body(name="fixture", pos=(*HOLE_XY, FIXTURE_HEIGHT))
     for i, wall in enumerate(geom.hole_walls):
-        _add_prism(spec, fixture, f"hole_wall_{i}", wall, COLORS["fixture"])
-    _add_prism(spec, fixture, "fixture_floor", geom.fixture_floor, COLORS["floor"])
+        _add_prism(spec, fixture, f"hole_wall_{i}", wall, COLORS["fixture"], meshes)
+    _add_prism(spec, fixture, "fixture_floor", geom.fixture_floor, COLORS["floor"], meshes)
     fixture.add_site(name="hole_top", pos=(0, 0, 0), group=SITE_GROUP)
     fixture.add_site(name="hole_bottom", pos=(0, 0, -geom.hole_depth), group=SITE_GROUP)
     # fixed third-person camera (videos, mjx_envs.PegInHole.render(camera="scene")): front-left of

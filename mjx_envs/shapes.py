@@ -217,6 +217,40 @@ class Prism:
         return centre, half, yaw
 
 
+def placement(mesh: Prism, prism: Prism, tol: float = 1e-9):
+    """(pos, quat) of a rigid motion taking the centred prism `mesh` onto `prism`, or None.
+
+    A mirror image counts: a prism is symmetric in z, so a reflection of its
+    polygon is a half turn about a horizontal axis. Congruent pieces (the X hole's
+    walls, the V peg's bars) then share one mesh, and MJX compiles one collision
+    function per distinct mesh (mujoco.mjx collision_driver), not per geom.
+    """
+    a, b = np.asarray(mesh.polygon), np.asarray(prism.polygon)
+    centre = b.mean(0)
+    b = b - centre
+    if len(a) != len(b) or abs((mesh.z1 - mesh.z0) - (prism.z1 - prism.z0)) > tol:
+        return None
+    pos = np.r_[centre, (prism.z0 + prism.z1) / 2]
+    for flip in (False, True):
+        src = a[::-1] * (1.0, -1.0) if flip else a     # the x-axis mirror, still counter-clockwise
+        for k in range(len(b)):
+            yaw = math.atan2(b[k, 1], b[k, 0]) - math.atan2(src[0, 1], src[0, 0])
+            c, s = math.cos(yaw), math.sin(yaw)
+            if np.allclose(src @ np.array([[c, s], [-s, c]]), np.roll(b, -k, axis=0), rtol=0, atol=tol):
+                h = yaw / 2     # yaw about z after (flip) a half turn about x
+                return pos, (np.array([0.0, math.cos(h), math.sin(h), 0.0]) if flip
+                             else np.array([math.cos(h), 0.0, 0.0, math.sin(h)]))
+    return None
+
+
+def centred(prism: Prism) -> Prism:
+    """`prism` moved so its vertex mean is the origin and its z range symmetric: a shared mesh's own frame."""
+    xy = np.asarray(prism.polygon)
+    xy = xy - xy.mean(0)
+    h = (prism.z1 - prism.z0) / 2
+    return Prism(tuple((float(x), float(y)) for x, y in xy), -h, h)
+
+
 def _prism(poly: Polygon, z0: float, z1: float) -> Prism:
     poly = shapely.geometry.polygon.orient(_simplify(poly), 1.0)
     coords = tuple((float(x), float(y)) for x, y in poly.exterior.coords[:-1])
