@@ -93,13 +93,15 @@ for s in $sections; do
     coldstart)  # issue 24: the paper's S2P run on x_shape with an empty compilation cache, stopped after its first
       # chunk (its log: per-program trace / compile s on this device), COLDSTART_WITH sections in its compile window;
       # COLDSTART_TREE=DIR runs it from another source tree (a baseline commit's `git archive`, carried)
-      bo=${BENCH_OUT:-$out}; rm -rf /tmp/coldstart; echo "== coldstart ${COLDSTART_TREE:-} ($(date +%T))"
-      (cd "${COLDSTART_TREE:-.}" && PYTHONPATH=/tmp/site:$PWD S2P_JAX_CACHE=/tmp/coldstart/cache \
+      # (two at once, one per tree, keep apart: the folder and the log are named by the tree)
+      bo=${BENCH_OUT:-$out}; tag=${COLDSTART_TREE:+_$(basename "$COLDSTART_TREE" | tr -d .)}; cs_dir=/tmp/coldstart$tag
+      rm -rf "$cs_dir"; echo "== coldstart ${COLDSTART_TREE:-} ($(date +%T))"
+      (cd "${COLDSTART_TREE:-.}" && PYTHONPATH=/tmp/site:$PWD S2P_JAX_CACHE=$cs_dir/cache \
         XLA_PYTHON_CLIENT_PREALLOCATE=false python -m experiments.run --task=x_shape \
-        --method=s2p_drqv2 --frames=60000 --eval_every=5000 --eval_episodes=20 --logdir=/tmp/coldstart/run --no_progress \
-        --stop_after_chunks=1) > "$bo/coldstart.txt" 2>&1 &
+        --method=s2p_drqv2 --frames=60000 --eval_every=5000 --eval_episodes=20 --logdir=$cs_dir/run --no_progress \
+        --stop_after_chunks=1) > "$bo/coldstart$tag.txt" 2>&1 &
       cs=$!; [ -n "${COLDSTART_WITH:-}" ] && bash tools/gpu_session.sh $COLDSTART_WITH
-      wait $cs; echo "rc $?"; grep -v warp "$bo/coldstart.txt" | tail -12; echo "== coldstart done ($(date +%T))" ;;
+      wait $cs; echo "rc $?"; grep -v warp "$bo/coldstart$tag.txt" | tail -12; echo "== coldstart$tag done ($(date +%T))" ;;
     mps)  # issue 24: MPS_K learner benches at once (S2P and DrQ-v2 alternating, 128 updates a scan, as the
       # paper runs share a GPU), time-sliced, then under CUDA MPS (kernels of several processes at once); MPS stays
       # on for what follows (paperbg's runs) when the benches together gained MPS_GAIN or more (tools/mps_ab.py)
