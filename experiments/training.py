@@ -273,22 +273,20 @@ def precompile(b: Built, cfg: RunConfig, log: Callable[[str], None] | None = Non
     keys = train_lib.seed_keys(cfg.seed, cfg.num_seeds)
     state = jax.eval_shape(b.init, keys)
     eval_keys = jax.eval_shape(lambda: train_lib.eval_keys(cfg.seed, cfg.num_seeds, 0))
-    # The longest compile first, each submitted once traced: XLA compiles without the GIL,
-    # so run_chunk's compile overlaps the tracing of the other two.
-    lower = {"run_chunk": lambda: b.run_chunk.lower(state),
-             "evaluate": lambda: b.evaluate.lower(state.seeds.agent, eval_keys), "init": lambda: b.init.lower(keys)}
-    traced, futures = {}, {}
-    with ThreadPoolExecutor(len(lower)) as pool:
-        for name, fn in lower.items():
-            t = time.time()
-            lowered = fn()
-            traced[name] = time.time() - t
-            futures[name] = pool.submit(_timed_compile, lowered)
+    lower = {"init": lambda: b.init.lower(keys), "evaluate": lambda: b.evaluate.lower(state.seeds.agent, eval_keys),
+             "run_chunk": lambda: b.run_chunk.lower(state)}
+    lowered, traced = {}, {}
+    for name, fn in lower.items():
+        t = time.time()
+        lowered[name] = fn()
+        traced[name] = time.time() - t
+    with ThreadPoolExecutor(len(lowered)) as pool:
+        futures = {k: pool.submit(_timed_compile, low) for k, low in lowered.items()}
         _report_compile(futures, t0, log)
         done = {k: f.result() for k, f in futures.items()}
     b.compiled.update({k: exe for k, (exe, _) in done.items()})
     log("  per program, trace / compile s (compiles overlap): " + ", ".join(
-        f"{k} {traced[k]:.1f} / {done[k][1]:.1f}" for k in ("init", "evaluate", "run_chunk")))
+        f"{k} {traced[k]:.1f} / {done[k][1]:.1f}" for k in lowered))
 
 
 def _timed_compile(lowered):

@@ -3,6 +3,7 @@
 Parametrised over the registry, so a new peg shape is tested by adding its entry.
 """
 import mujoco
+import numpy as np
 import pytest
 from shapely.geometry import Polygon
 from shapely.ops import unary_union
@@ -55,7 +56,6 @@ def test_readers_of_the_registry_see_every_task():
 def test_congruent_pieces_share_a_mesh_and_each_sits_where_its_prism_is(task):
     """MJX compiles one collision function per distinct mesh, so congruent pieces share one;
     each geom's world-frame hull must still be its own prism's vertices."""
-    import numpy as np
     geom = shapes.task_geometry(task)
     model, _ = scene.build_model(scene.SceneConfig(task=task))
     data = mujoco.MjData(model)
@@ -84,7 +84,6 @@ def test_congruent_pieces_share_a_mesh_and_each_sits_where_its_prism_is(task):
 
 
 def test_placement_takes_a_mirror_image_and_rejects_another_shape():
-    import numpy as np
     right_trapezoid = shapes.Prism(((0.0, 0.0), (2.0, 0.0), (2.0, 1.0), (1.0, 1.0)), 0.0, 0.5)
     mirrored = shapes.Prism(((0.0, 0.0), (-1.0, 1.0), (-2.0, 1.0), (-2.0, 0.0)), 0.0, 0.5)
     # the same outline rotated a quarter turn about z and moved
