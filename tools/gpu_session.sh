@@ -90,18 +90,34 @@ for s in $sections; do
         XLA_FLAGS="$f" XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 150 python -m experiments.bench learner \
           --agents s2p --updates 128 --no_flops 2>&1 | grep -v warp | tee "${BENCH_OUT:-$out}/cmdbuf_$i.txt" | tail -4
       done; echo "== cmdbuf done ($(date +%T))" ;;
-    coldstart)  # issue 24: the paper's S2P run on x_shape with an empty compilation cache, stopped after its first
-      # chunk (its log: per-program trace / compile s on this device), COLDSTART_WITH sections in its compile window;
-      # COLDSTART_TREE=DIR runs it from another source tree (a baseline commit's `git archive`, carried)
-      # (two at once, one per tree, keep apart: the folder and the log are named by the tree)
-      bo=${BENCH_OUT:-$out}; tag=${COLDSTART_TREE:+_$(basename "$COLDSTART_TREE" | tr -d .)}; cs_dir=/tmp/coldstart$tag
-      rm -rf "$cs_dir"; echo "== coldstart ${COLDSTART_TREE:-} ($(date +%T))"
-      (cd "${COLDSTART_TREE:-.}" && PYTHONPATH=/tmp/site:$PWD S2P_JAX_CACHE=$cs_dir/cache \
-        XLA_PYTHON_CLIENT_PREALLOCATE=false python -m experiments.run --task=x_shape \
-        --method=s2p_drqv2 --frames=60000 --eval_every=5000 --eval_episodes=20 --logdir=$cs_dir/run --no_progress \
-        --stop_after_chunks=1) > "$bo/coldstart$tag.txt" 2>&1 &
-      cs=$!; [ -n "${COLDSTART_WITH:-}" ] && bash tools/gpu_session.sh $COLDSTART_WITH
-      wait $cs; echo "rc $?"; grep -v warp "$bo/coldstart$tag.txt" | tail -12; echo "== coldstart$tag done ($(date +%T))" ;;
+    coldstart)  # issue 24: the paper's S2P run on x_shape with an empty compilation cache (its log: per-program
+      # trace / compile s on this device), stopped after its first chunk, or COLDSTART_UNTIL=eval: killed once its
+      # frame-0 eval is written (metrics.jsonl wall_seconds: the cold start to that eval); COLDSTART_WITH sections
+      # run in its compile window. COLDSTART_VARIANTS="TREE|XLA_FLAGS;..." runs several at once, side by side
+      # (default "${COLDSTART_TREE:-.}|"): TREE another source tree (a baseline commit's `git archive`, carried),
+      # XLA_FLAGS added for that one; folder and log are named by both (coldstart_<tree><flags>)
+      bo=${BENCH_OUT:-$out}; IFS=';' read -ra cs_variants <<< "${COLDSTART_VARIANTS:-${COLDSTART_TREE:-.}|}"
+      cs_pids=(); cs_tags=()
+      for v in "${cs_variants[@]}"; do
+        tree=${v%%|*}; flags=${v#*|}; [ "$flags" = "$v" ] && flags=""
+        tag=$([ "$tree" != . ] && basename "$tree" | tr -d .)$(echo "$flags" | sed 's/--xla_gpu_//g; s/[^a-zA-Z0-9]//g' | cut -c1-40)
+        tag=${tag:+_$tag}; cs_dir=/tmp/coldstart$tag; rm -rf "$cs_dir"; mkdir -p "$cs_dir"
+        echo "== coldstart$tag: tree $tree, XLA_FLAGS '$flags' ($(date +%T))"
+        (cd "$tree" && PYTHONPATH=/tmp/site:$PWD S2P_JAX_CACHE=$cs_dir/cache XLA_FLAGS="$flags" \
+          XLA_PYTHON_CLIENT_PREALLOCATE=false exec python -m experiments.run --task=x_shape \
+          --method=s2p_drqv2 --frames=60000 --eval_every=5000 --eval_episodes=20 --logdir=$cs_dir/run --no_progress \
+          --stop_after_chunks=1) > "$bo/coldstart$tag.txt" 2>&1 &
+        cs_pids+=($!); cs_tags+=("$tag")
+        if [ "${COLDSTART_UNTIL:-chunk}" = eval ]; then  # a watcher: kill it once the frame-0 eval line is there
+          (while kill -0 ${cs_pids[-1]} 2>/dev/null && ! [ -s "$cs_dir/run/metrics.jsonl" ]; do sleep 1; done
+           kill -9 ${cs_pids[-1]} 2>/dev/null; cp "$cs_dir/run/metrics.jsonl" "$bo/coldstart${tag}_metrics.jsonl" 2>/dev/null) &
+        fi
+      done
+      [ -n "${COLDSTART_WITH:-}" ] && bash tools/gpu_session.sh $COLDSTART_WITH
+      for i in "${!cs_pids[@]}"; do
+        wait ${cs_pids[$i]}; echo "== coldstart${cs_tags[$i]}: rc $? ($(date +%T))"
+        grep -v warp "$bo/coldstart${cs_tags[$i]}.txt" | grep -v "still compiling" | tail -6
+      done; wait; echo "== coldstart done ($(date +%T))" ;;
     mps)  # issue 24: MPS_K learner benches at once (S2P and DrQ-v2 alternating, 128 updates a scan, as the
       # paper runs share a GPU), time-sliced, then under CUDA MPS (kernels of several processes at once); MPS stays
       # on for what follows (paperbg's runs) when the benches together gained MPS_GAIN or more (tools/mps_ab.py)
