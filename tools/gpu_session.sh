@@ -95,7 +95,7 @@ for s in $sections; do
       # frame-0 eval is written (metrics.jsonl wall_seconds: the cold start to that eval); COLDSTART_WITH sections
       # run in its compile window. COLDSTART_VARIANTS="TREE|XLA_FLAGS;..." runs several at once, side by side
       # (default "${COLDSTART_TREE:-.}|"): TREE another source tree (a baseline commit's `git archive`, carried),
-      # XLA_FLAGS added for that one; folder and log are named by both (coldstart_<tree><flags>)
+      # XLA_FLAGS added to the environment's for that one; folder and log are named by both (coldstart_<tree><flags>)
       bo=${BENCH_OUT:-$out}; IFS=';' read -ra cs_variants <<< "${COLDSTART_VARIANTS:-${COLDSTART_TREE:-.}|}"
       cs_pids=(); cs_tags=()
       for v in "${cs_variants[@]}"; do
@@ -103,7 +103,7 @@ for s in $sections; do
         tag=$([ "$tree" != . ] && basename "$tree" | tr -d .)$(echo "$flags" | sed 's/--xla_gpu_//g; s/[^a-zA-Z0-9]//g' | cut -c1-40)
         tag=${tag:+_$tag}; cs_dir=/tmp/coldstart$tag; rm -rf "$cs_dir"; mkdir -p "$cs_dir"
         echo "== coldstart$tag: tree $tree, XLA_FLAGS '$flags' ($(date +%T))"
-        (cd "$tree" && PYTHONPATH=/tmp/site:$PWD S2P_JAX_CACHE=$cs_dir/cache XLA_FLAGS="$flags" \
+        (cd "$tree" && PYTHONPATH=/tmp/site:$PWD S2P_JAX_CACHE=$cs_dir/cache XLA_FLAGS="${XLA_FLAGS:-} $flags" \
           XLA_PYTHON_CLIENT_PREALLOCATE=false exec python -m experiments.run --task=x_shape \
           --method=s2p_drqv2 --frames=60000 --eval_every=5000 --eval_episodes=20 --logdir=$cs_dir/run --no_progress \
           --stop_after_chunks=1) > "$bo/coldstart$tag.txt" 2>&1 &
