@@ -95,13 +95,15 @@ for s in $sections; do
       # frame-0 eval is written (metrics.jsonl wall_seconds: the cold start to that eval); COLDSTART_WITH sections
       # run in its compile window. COLDSTART_VARIANTS="TREE|XLA_FLAGS;..." runs several at once, side by side
       # (default "${COLDSTART_TREE:-.}|"): TREE another source tree (a baseline commit's `git archive`, carried),
-      # XLA_FLAGS added to the environment's for that one; folder and log are named by both (coldstart_<tree><flags>)
+      # XLA_FLAGS added to the environment's for that one; folder and log are named by both (coldstart_<tree><flags>,
+      # a repeated variant gets _r2, _r3: a same-call noise check)
       bo=${BENCH_OUT:-$out}; IFS=';' read -ra cs_variants <<< "${COLDSTART_VARIANTS:-${COLDSTART_TREE:-.}|}"
-      cs_pids=(); cs_tags=()
+      cs_pids=(); cs_tags=(); declare -A seen=()
       for v in "${cs_variants[@]}"; do
         tree=${v%%|*}; flags=${v#*|}; [ "$flags" = "$v" ] && flags=""
         tag=$([ "$tree" != . ] && basename "$tree" | tr -d .)$(echo "$flags" | sed 's/--xla_gpu_//g; s/[^a-zA-Z0-9]//g' | cut -c1-40)
-        tag=${tag:+_$tag}; cs_dir=/tmp/coldstart$tag; rm -rf "$cs_dir"; mkdir -p "$cs_dir"
+        tag=${tag:+_$tag}; seen[$tag.]=$(( ${seen[$tag.]:-0} + 1 )); [ ${seen[$tag.]} -gt 1 ] && tag=${tag}_r${seen[$tag.]}
+        cs_dir=/tmp/coldstart$tag; rm -rf "$cs_dir"; mkdir -p "$cs_dir"
         echo "== coldstart$tag: tree $tree, XLA_FLAGS '$flags' ($(date +%T))"
         (cd "$tree" && PYTHONPATH=/tmp/site:$PWD S2P_JAX_CACHE=$cs_dir/cache XLA_FLAGS="${XLA_FLAGS:-} $flags" \
           XLA_PYTHON_CLIENT_PREALLOCATE=false exec python -m experiments.run --task=x_shape \
