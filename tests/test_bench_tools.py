@@ -288,3 +288,33 @@ def test_mps_ab_keeps_mps_only_when_every_bench_gained(tmp_path, capsys):
     assert mps_ab.main([str(tmp_path), "1.3"]) == 1
     (tmp_path / "mps_2.json").unlink()                                          # a bench that failed
     assert mps_ab.main([str(tmp_path), "1.0"]) == 1
+
+
+def test_paper_plan_keeps_the_runs_that_fit_the_budget(capsys):
+    """tools/paper_plan.py: whole runs only (the replay cannot leave the device), seed outermost as
+    gpu_session.sh's grid, the cold-start A/B alone when no run fits, nothing below a start's cost."""
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
+    import paper_plan
+
+    with open(os.path.join(os.path.dirname(__file__), "..", "tools", "gpu_session.sh")) as f:
+        script = f.read()
+    loops = [script.find(s) for s in ("for sd in ${PAPER_SEEDS", "for t in ${PAPER_TASKS",
+                                      "for m in ${PAPER_METHODS:-s2p_drqv2 drqv2}")]
+    assert -1 < loops[0] < loops[1] < loops[2]          # the grid order the plan counts on
+    assert paper_plan.grid(["1", "2"], ["x_shape"])[:3] == [
+        ("1", "x_shape", "s2p_drqv2"), ("1", "x_shape", "drqv2"), ("2", "x_shape", "s2p_drqv2")]
+    counts = {b: len(paper_plan.plan(b, ["1", "2"], ["x_shape"], "abc")["runs"]) for b in (1800, 1439, 1154, 764, 554)}
+    assert counts == {1800: 4, 1439: 3, 1154: 2, 764: 1, 554: 0}
+    full = paper_plan.plan(1800, ["1", "2"], ["x_shape"], "abc")
+    assert "PAPER_MAX" not in full["command"] and "COMMIT=abc" in full["command"] and full["calls"] >= 2
+    one = paper_plan.plan(764, ["1", "2"], ["x_shape"], "abc")
+    assert "PAPER_MAX=1" in one["command"] and one["calls"] == 1
+    assert "PAPER_PACK_AT=570" in one["command"]
+    assert "bash tools/gpu_session.sh coldstart" in paper_plan.plan(554, ["1"], ["x_shape"], "abc")["command"]
+    assert paper_plan.main(["300", "--tasks", "x_shape"])["command"] is None
+    assert "too little" in capsys.readouterr().out
+    for b in (1800, 1439, 1154, 764):   # each plan's runs fit the budget they were planned for
+        n = len(paper_plan.plan(b, ["1", "2"], ["x_shape", "v_shape"], "abc")["runs"])
+        assert paper_plan.runs_cost_s(n) <= b < paper_plan.runs_cost_s(n + 1)

@@ -1,0 +1,92 @@
+"""What of issue 23's paper-reward runs fits the device time left, as the first device command.
+
+    python tools/paper_plan.py BUDGET_LEFT_S [--seeds "1 2"] [--tasks x_shape] [--commit HASH]
+
+A run's replay (2.0 GB) cannot leave the device machine, so a run must finish within the
+lease it starts in: the plan keeps the first N runs of gpu_session.sh's grid (seed outermost,
+then task, then S2P before DrQ-v2) that fit the budget, or, with too little for one run, the
+cold-start A/B alone. The costs are measured figures (docs/benchmarks.md, docs/learning.md):
+- one S2P run alone, cold, on an H100: 458 s (2cac196, 148 s of it to the frame-0 eval);
+- runs sharing one GPU: about 180 s of compiles together, then at least 205 env frames/s in all
+  (an H100's S2P run alone: 61,440 frames in 300 s of chunks; six runs sharing an H200 made 234);
+- a start that succeeds takes about 90 s of the budget (a failed one costs as much), and the
+  calls' turnover and packing about 40 s.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+
+START_S = 90                  # a machine start, out of the budget
+MARGIN_S = 40                 # the calls' transfers, packing and warm-window gaps
+ALONE_S = 458                 # one cold S2P run alone, H100
+COMPILE_S = 180               # the compiles of runs started together
+FRAMES_PER_RUN = 61_440       # 24 chunks of 2,560 frames
+SHARED_FPS = 205              # env frames/s of runs sharing one GPU, at least
+COLDSTART_S = 230             # the cold-start A/B alone (each variant killed at its frame-0 eval)
+CALL_S = 600                  # one device command's limit
+COLDSTART_VARIANTS = ".t55904cd|;.|;.|--xla_gpu_autotune_level=0"
+
+
+def grid(seeds: list[str], tasks: list[str], methods=("s2p_drqv2", "drqv2")) -> list[tuple[str, str, str]]:
+    """gpu_session.sh paper_runs's order: seed outermost, then task, then method."""
+    return [(s, t, m) for s in seeds for t in tasks for m in methods]
+
+
+def runs_cost_s(n: int) -> float:
+    """Device seconds for the first n runs of the grid, started together, start included."""
+    if n <= 0:
+        return 0.0
+    body = ALONE_S if n == 1 else COMPILE_S + n * FRAMES_PER_RUN / SHARED_FPS
+    return START_S + body + MARGIN_S
+
+
+def fits(budget_s: float, total: int) -> int:
+    """The most runs of a grid of `total` that finish within `budget_s`."""
+    return max([n for n in range(total + 1) if runs_cost_s(n) <= budget_s], default=0)
+
+
+def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str) -> dict:
+    g = grid(seeds, tasks)
+    n = fits(budget_s, len(g))
+    if n == 0:
+        ok = budget_s >= START_S + COLDSTART_S + MARGIN_S
+        return {"runs": [], "calls": 1 if ok else 0, "command": (
+            f'COLDSTART_UNTIL=eval COLDSTART_VARIANTS="{COLDSTART_VARIANTS}" timeout {COLDSTART_S} '
+            "bash tools/gpu_session.sh coldstart") if ok else None}
+    lease = runs_cost_s(n) - START_S                        # seconds of commands on the machine
+    calls = max(1, math.ceil(lease / CALL_S))
+    env = (f'COMMIT={commit} PAPER_TASKS="{" ".join(tasks)}" PAPER_SEEDS="{" ".join(seeds)}"'
+           + (f" PAPER_MAX={n}" if n < len(g) else "")
+           + f' PAPER_WITH=coldstart COLDSTART_UNTIL=eval COLDSTART_VARIANTS="{COLDSTART_VARIANTS}"')
+    pack_at = int(min(CALL_S - 30, budget_s - START_S - MARGIN_S))   # the first call packs by then
+    return {"runs": g[:n], "calls": calls,
+            "command": f"{env} PAPER_PACK_AT={pack_at} bash tools/gpu_session.sh paperbg"}
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("budget_s", type=float, help="status's budget_left_s")
+    p.add_argument("--seeds", default="1 2")
+    p.add_argument("--tasks", default="x_shape v_shape trapezoid")
+    p.add_argument("--commit", default="$(git rev-parse --short HEAD)")
+    a = p.parse_args(argv)
+    out = plan(a.budget_s, a.seeds.split(), a.tasks.split(), a.commit)
+    if out["command"] is None:
+        print(f"{a.budget_s:.0f} s: too little for a start and the cold-start A/B "
+              f"({START_S + COLDSTART_S + MARGIN_S} s)")
+        return out
+    names = ", ".join(f"{t} {m} s{s}" for s, t, m in out["runs"])
+    print(f"{a.budget_s:.0f} s: " + (f"{len(out['runs'])} run(s), {names}; about {out['calls']} call(s)"
+                                     if names else "no run fits; the cold-start A/B alone"))
+    print(out["command"])
+    print('carry [".whl", ".t55904cd"] (the A/B baseline tree: mkdir .t55904cd && git archive 55904cd mjx_envs '
+          "s2p_jax experiments assets pyproject.toml | tar -x -C .t55904cd)")
+    if out["calls"] > 1:
+        print("then the same command again within 30 s of each reply; the last call adds PAPER_STOP=1 "
+              "and PAPER_PACK_AT a little under the budget_left_s its reply's lease gives")
+    return out
+
+
+if __name__ == "__main__":
+    main()
