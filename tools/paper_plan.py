@@ -1,6 +1,6 @@
 """What of issue 23's paper-reward runs fits the device time left, as the first device command.
 
-    python tools/paper_plan.py BUDGET_LEFT_S [--seeds "1 2"] [--tasks x_shape] [--commit HASH]
+    python tools/paper_plan.py BUDGET_LEFT_S [--seeds "1 2"] [--tasks x_shape] [--commit HASH (default HEAD)]
 
 A run's replay (2.0 GB) cannot leave the device machine, so a run must finish within the
 lease it starts in: the plan keeps the first N runs of gpu_session.sh's grid (seed outermost,
@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import subprocess
 
 START_S = 90                  # a machine start, out of the budget
 MARGIN_S = 40                 # the calls' transfers, packing and warm-window gaps
@@ -69,8 +71,12 @@ def main(argv=None) -> dict:
     p.add_argument("budget_s", type=float, help="status's budget_left_s")
     p.add_argument("--seeds", default="1 2")
     p.add_argument("--tasks", default="x_shape v_shape trapezoid")
-    p.add_argument("--commit", default="$(git rev-parse --short HEAD)")
+    p.add_argument("--commit", help="default: this checkout's HEAD (the device copy has no .git)")
     a = p.parse_args(argv)
+    if a.commit is None:
+        here = os.path.dirname(os.path.abspath(__file__))
+        git = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+        a.commit = git.stdout.strip() or "unknown"
     out = plan(a.budget_s, a.seeds.split(), a.tasks.split(), a.commit)
     if out["command"] is None:
         print(f"{a.budget_s:.0f} s: too little for a start and the cold-start A/B "
