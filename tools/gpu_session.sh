@@ -102,6 +102,7 @@ for s in $sections; do
       for v in "${cs_variants[@]}"; do
         tree=${v%%|*}; flags=${v#*|}; [ "$flags" = "$v" ] && flags=""
         tag=$([ "$tree" != . ] && basename "$tree" | tr -d .)$(echo "$flags" | sed 's/--xla_gpu_//g; s/[^a-zA-Z0-9]//g' | cut -c1-40)
+        # seen: variants by tag (keyed "$tag." since the current tree with no flags has the empty tag)
         tag=${tag:+_$tag}; seen[$tag.]=$(( ${seen[$tag.]:-0} + 1 )); [ ${seen[$tag.]} -gt 1 ] && tag=${tag}_r${seen[$tag.]}
         cs_dir=/tmp/coldstart$tag; rm -rf "$cs_dir"; mkdir -p "$cs_dir"
         echo "== coldstart$tag: tree $tree, XLA_FLAGS '$flags' ($(date +%T))"
