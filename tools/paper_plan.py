@@ -10,7 +10,9 @@ cold-start A/B alone. The costs are measured figures (docs/benchmarks.md, docs/l
 - runs sharing one GPU: about 180 s of compiles together, then at least 205 env frames/s in all
   (an H100's S2P run alone: 61,440 frames in 300 s of chunks; six runs sharing an H200 made 234);
 - a start that succeeds takes about 90 s of the budget (a failed one costs as much), and the
-  calls' turnover and packing about 40 s.
+  calls' turnover and packing about 40 s;
+- under about 300 s left a request is refused as too little (though `status` may still say
+  `can_start_another: true`) and costs 90 s.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ FRAMES_PER_RUN = 61_440       # 24 chunks of 2,560 frames
 SHARED_FPS = 205              # env frames/s of runs sharing one GPU, at least
 COLDSTART_S = 230             # the cold-start A/B alone (each variant killed at its frame-0 eval)
 CALL_S = 600                  # one device command's limit
+REFUSED_UNDER_S = 300         # answered "too little ... to start another" at 254 s and 299 s left (90 s each)
 COLDSTART_VARIANTS = ".t55904cd|;.|;.|--xla_gpu_autotune_level=0"
 
 
@@ -80,7 +83,8 @@ def main(argv=None) -> dict:
     out = plan(a.budget_s, a.seeds.split(), a.tasks.split(), a.commit)
     if out["command"] is None:
         print(f"{a.budget_s:.0f} s: too little for a start and the cold-start A/B "
-              f"({START_S + COLDSTART_S + MARGIN_S} s)")
+              f"({START_S + COLDSTART_S + MARGIN_S} s); under about {REFUSED_UNDER_S} s a request is refused "
+              "as 'too little device-machine time' and still costs a start's 90 s: ask no more")
         return out
     names = ", ".join(f"{t} {m} s{s}" for s, t, m in out["runs"])
     print(f"{a.budget_s:.0f} s: " + (f"{len(out['runs'])} run(s), {names}; about {out['calls']} call(s)"
