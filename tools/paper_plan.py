@@ -82,9 +82,10 @@ def main(argv=None) -> dict:
         a.commit = git.stdout.strip() or "unknown"
     out = plan(a.budget_s, a.seeds.split(), a.tasks.split(), a.commit)
     if out["command"] is None:
+        refused = (f"; under about {REFUSED_UNDER_S} s a request is refused as 'too little device-machine "
+                   "time' and still costs a start's 90 s: ask no more") if a.budget_s < REFUSED_UNDER_S else ""
         print(f"{a.budget_s:.0f} s: too little for a start and the cold-start A/B "
-              f"({START_S + COLDSTART_S + MARGIN_S} s); under about {REFUSED_UNDER_S} s a request is refused "
-              "as 'too little device-machine time' and still costs a start's 90 s: ask no more")
+              f"({START_S + COLDSTART_S + MARGIN_S} s){refused}")
         return out
     names = ", ".join(f"{t} {m} s{s}" for s, t, m in out["runs"])
     print(f"{a.budget_s:.0f} s: " + (f"{len(out['runs'])} run(s), {names}; about {out['calls']} call(s)"
