@@ -30,7 +30,8 @@ SHARED_FPS = 205              # env frames/s of runs sharing one GPU, at least
 COLDSTART_S = 230             # the cold-start A/B alone (each variant killed at its frame-0 eval)
 CALL_S = 600                  # one device command's limit
 REFUSED_UNDER_S = 300         # answered "too little ... to start another" at 254 s and 299 s left (90 s each)
-COLDSTART_VARIANTS = ".t55904cd|;.|;.|--xla_gpu_autotune_level=0"
+BASELINE = "55904cd"           # the cold-start A/B's baseline commit, carried as the tree .t<commit>
+COLDSTART_VARIANTS = f".t{BASELINE}|;.|;.|--xla_gpu_autotune_level=0"
 
 
 def grid(seeds: list[str], tasks: list[str], methods=("s2p_drqv2", "drqv2")) -> list[tuple[str, str, str]]:
@@ -83,7 +84,7 @@ def main(argv=None) -> dict:
     out = plan(a.budget_s, a.seeds.split(), a.tasks.split(), a.commit)
     if out["command"] is None:
         refused = (f"; under about {REFUSED_UNDER_S} s a request is refused as 'too little device-machine "
-                   "time' and still costs a start's 90 s: ask no more") if a.budget_s < REFUSED_UNDER_S else ""
+                   f"time' and still costs a start's {START_S} s: ask no more") if a.budget_s < REFUSED_UNDER_S else ""
         print(f"{a.budget_s:.0f} s: too little for a start and the cold-start A/B "
               f"({START_S + COLDSTART_S + MARGIN_S} s){refused}")
         return out
@@ -91,8 +92,8 @@ def main(argv=None) -> dict:
     print(f"{a.budget_s:.0f} s: " + (f"{len(out['runs'])} run(s), {names}; about {out['calls']} call(s)"
                                      if names else "no run fits; the cold-start A/B alone"))
     print(out["command"])
-    print('carry [".whl", ".t55904cd"] (the A/B baseline tree: mkdir .t55904cd && git archive 55904cd mjx_envs '
-          "s2p_jax experiments assets pyproject.toml | tar -x -C .t55904cd)")
+    print(f'carry [".whl", ".t{BASELINE}"] (the A/B baseline tree: mkdir .t{BASELINE} && git archive {BASELINE} '
+          f"mjx_envs s2p_jax experiments assets pyproject.toml | tar -x -C .t{BASELINE})")
     if out["calls"] > 1:
         print("then the same command again within 30 s of each reply; the last call adds PAPER_STOP=1 "
               "and PAPER_PACK_AT a little under the budget_left_s its reply's lease gives")
