@@ -19,9 +19,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from mjx_envs import osc, randomize, render, scene, shapes
+from mjx_envs.mjx_import import mjx
+from mujoco.mjx._src import support as mjx_support  # after mjx_import: loads quietly
 
 # Nominal arm pose: peg tip 40 mm above the hole centre, peg upright, yaw 0
 # (solved once with C MuJoCo on the planar sub-chain q2, q4, q6, q7).
@@ -308,7 +309,7 @@ class PegInHole:
         """
         if data._impl.contact.dist.shape[0] == 0:
             return jnp.zeros(3)
-        force, idx = mjx._src.support.contact_force_dim(self.mjx_model, data, 3)
+        force, idx = mjx_support.contact_force_dim(self.mjx_model, data, 3)
         frames = data._impl.contact.frame[idx].reshape(-1, 3, 3)
         world = jnp.einsum("ci,cij->cj", force[:, :3], frames)  # force of geom1 on geom2
         return -jnp.sum(world, axis=0)                            # geom1 is always peg/guard

@@ -19,7 +19,8 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
+
+from mjx_envs.mjx_import import mjx
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,9 +1,10 @@
 """Every CLI's --help exits 0 and shows every option's default; the one boolean style.
 
 In-process: each CLI's `main(["--help"])` (argparse exits before anything runs),
-stdout captured. The CLIs: experiments.{run, oracle, plot, serve}, experiments.bench
-(and each benchmark, profile_trace), experiments.probes.{physics_sweep,
-insertion_probe, render_check} and the tools/*.py with flags.
+stdout captured; `experiments.run --help` also in a fresh process, where MuJoCo first
+loads. The CLIs: experiments.{run, oracle, plot, serve}, experiments.bench (and each
+benchmark, profile_trace), experiments.probes.{physics_sweep, insertion_probe,
+render_check} and the tools/*.py with flags.
 """
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ import importlib
 import importlib.util
 import os
 import re
+import subprocess
+import sys
 
 import pytest
 
@@ -77,6 +80,13 @@ def test_help_exits_0_and_shows_every_default(get_main, argv, capsys, monkeypatc
     options = option_blocks(text)
     assert len(options) >= 2, text
     assert check_defaults(text) == [], text
+
+
+def test_a_fresh_process_prints_the_help_alone():
+    """stdout is the CLI's own: loading mujoco.mjx prints no Warp notice (`mjx_envs.mjx_import`)."""
+    out = subprocess.run([sys.executable, "-m", "experiments.run", "--help"], cwd=ROOT,
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.startswith("usage: "), out.stdout[:300]
 
 
 def test_bench_help_lists_the_benchmarks(capsys, monkeypatch):
