@@ -13,9 +13,11 @@ import sys
 _WARP_NOTICES = ("Failed to import warp:", "Failed to import mujoco_warp:")
 
 _printed = io.StringIO()
-with contextlib.redirect_stdout(_printed):
-    from mujoco import mjx  # noqa: E402
-sys.stdout.write("".join(line for line in _printed.getvalue().splitlines(keepends=True)
-                         if not line.startswith(_WARP_NOTICES)))
+try:
+    with contextlib.redirect_stdout(_printed):
+        from mujoco import mjx
+finally:  # a failed import keeps what it printed
+    sys.stdout.write("".join(line for line in _printed.getvalue().splitlines(keepends=True)
+                             if not line.startswith(_WARP_NOTICES)))
 
 __all__ = ["mjx"]
