@@ -11,7 +11,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def constraints() -> dict[str, str]:
-    """name -> version of every `name==version` line of constraints.txt (names normalised)."""
+    """name -> version of every `name==version` line of constraints.txt (names normalised).
+    A name listed twice is an error: tools/device_wheels.sh would hand both lines on as one
+    requirement and the device would go without that wheel."""
     pins = {}
     with open(os.path.join(ROOT, "constraints.txt")) as fh:
         for line in fh:
@@ -19,7 +21,9 @@ def constraints() -> dict[str, str]:
             if line:
                 name, sep, version = line.partition("==")
                 assert sep, f"constraints.txt: {line!r} is not name==version"
-                pins[re.sub(r"[-_.]+", "-", name).lower()] = version
+                key = re.sub(r"[-_.]+", "-", name).lower()
+                assert key not in pins, f"constraints.txt lists {name!r} twice"
+                pins[key] = version
     return pins
 
 
