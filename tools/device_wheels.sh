@@ -16,4 +16,16 @@ for p in "${DEVICE_PACKAGES[@]}"; do
   [ -n "$line" ] || { echo "error: $p is not in constraints.txt" >&2; exit 1; }
   pins+=("$p==${line#*==}")   # the built-in list's spelling of the name
 done
-exec "$top/../shared/tools/device-wheels" "${pins[@]}" "$@"
+"$top/../shared/tools/device-wheels" "${pins[@]}" "$@"
+# That tool reports a failed download and exits 0: check here that .whl holds each pin's
+# wheel, and no other version of it (pip stops on two), before a device call finds out.
+bad=0
+for pin in "${pins[@]}"; do
+  n=$(echo "${pin%%==*}" | tr '[:upper:]-' '[:lower:]_'); v=${pin#*==}
+  have=$(ls "$top/.whl" | tr '[:upper:]' '[:lower:]' | grep "^${n}-" || true)
+  echo "$have" | grep -q "^${n}-${v}-" || { echo "error: .whl has no wheel of $pin" >&2; bad=1; }
+  if echo "$have" | grep -v "^${n}-${v}-" | grep -q .; then
+    echo "error: .whl holds another version of ${pin%%==*} beside $v: delete .whl and fetch again" >&2; bad=1
+  fi
+done
+exit $bad
