@@ -302,7 +302,7 @@ def _timed_compile(lowered):
 
 # Cold compile of the three programs, measured: the README's CPU command on 2 cores
 # (docs/benchmarks.md, "The README's CPU command, cold") and the paper's config on an H100.
-_COLD_COMPILE = {"cpu": "about 3 minutes on 2 CPU cores", "gpu": "about 2 minutes"}
+_COLD_COMPILE = {"cpu": "1-2 minutes on 2 CPU cores", "gpu": "about 2 minutes"}
 
 
 def _report_compile(futures, t0: float, log: Callable[[str], None], every: float = 30.0) -> None:
