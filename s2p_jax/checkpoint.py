@@ -1,9 +1,12 @@
 """Orbax checkpoints of the whole train state (agent, envs, replay, rngs) plus JSON metadata.
 
 Layout: `<run_dir>/checkpoints/<step>/{state,meta}` (orbax CheckpointManager,
-step = chunks done). Saves are synchronous: the next chunk donates the state's
-buffers, so the write must be finished before it runs. The replay buffer is in
-the state, so a checkpoint is about the replay's size (replay.buffer_bytes).
+step = chunks done). A save copies the state to host memory and returns; orbax
+writes it in a background thread while the next chunk runs (the chunk donates
+the state's device buffers, so the copy comes first). A save, a read and `close`
+first wait for the write before them. The replay buffer is in the state, so a
+checkpoint is about the replay's size (replay.buffer_bytes), and the host holds
+one such copy while it is written.
 
 The state is stored as a flat dict {leaf path: array} of its non-empty
 leaves: orbax refuses zero-size arrays (mjx.Data has several) and a flat dict
@@ -31,27 +34,46 @@ class Checkpointer:
         if not create and not os.path.isdir(self.directory):
             raise CheckpointError(f"no checkpoint directory {self.directory}")
         options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=create,
-                                               enable_async_checkpointing=False)
+                                               enable_async_checkpointing=True)
         self._mngr = ocp.CheckpointManager(self.directory, options=options,
                                            item_names=("state", "meta"))
 
     def latest_step(self) -> int | None:
+        self.wait_until_finished()             # a step in writing is not on disk yet
         return self._mngr.latest_step()
 
     def all_steps(self) -> list[int]:
+        self.wait_until_finished()
         return list(self._mngr.all_steps())
 
-    def save(self, step: int, state, meta: dict) -> None:
-        """Write and wait; an existing step is overwritten only by the same step number."""
-        self._mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_flat(state)),
+    def _step(self, step: int | None) -> int:
+        """`step` (the latest if None), once any write in progress is on disk."""
+        latest = self.latest_step()
+        step = latest if step is None else step
+        if step is None:
+            raise CheckpointError(f"no checkpoint in {self.directory}")
+        return step
+
+    def save(self, step: int, state, meta: dict, wait: bool = False) -> None:
+        """Copy `state` to host memory, then write it in the background (`wait`: and wait).
+
+        On return the caller may donate or delete the state's device buffers. An
+        existing step is overwritten only by the same step number.
+        """
+        self.wait_until_finished()             # one host copy at a time
+        host = {k: np.array(x, copy=True) for k, x in _flat(state).items()}
+        self._mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(host),
                                                        meta=ocp.args.JsonSave(meta)), force=True)
+        if wait:
+            self.wait_until_finished()
+
+    def wait_until_finished(self) -> None:
+        """Block until the background write of the last save is on disk."""
         self._mngr.wait_until_finished()
 
     def restore(self, abstract_state, step: int | None = None):
         """(state, meta) of `step` (latest if None) onto abstract_state's shapes and shardings."""
-        step = self.latest_step() if step is None else step
-        if step is None:
-            raise CheckpointError(f"no checkpoint in {self.directory}")
+        step = self._step(step)
         target = _flat(jax.tree.map(_abstract, abstract_state))
         try:
             out = self._mngr.restore(step, args=ocp.args.Composite(
@@ -63,9 +85,7 @@ class Checkpointer:
 
     def read_meta(self, step: int | None = None) -> dict:
         """The JSON metadata of `step` (latest if None) alone: no array is read."""
-        step = self.latest_step() if step is None else step
-        if step is None:
-            raise CheckpointError(f"no checkpoint in {self.directory}")
+        step = self._step(step)
         try:
             return dict(self._mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"])
         except Exception as e:
@@ -78,9 +98,7 @@ class Checkpointer:
         policy server: orbax's partial restore reads those arrays and never loads
         the rest (the replay, about all of a checkpoint's bytes, or the envs).
         """
-        step = self.latest_step() if step is None else step
-        if step is None:
-            raise CheckpointError(f"no checkpoint in {self.directory}")
+        step = self._step(step)
         abstract_state = jax.tree.map(_abstract, abstract_state)
         key_of = {id(x): _key(path) for path, x in jax.tree_util.tree_flatten_with_path(abstract_state)[0]}
         sub = part(abstract_state)
@@ -108,6 +126,8 @@ class Checkpointer:
                                f"({type(e).__name__}: {msg[:200]})")
 
     def close(self) -> None:
+        """Finish the last save's write, then release the manager."""
+        self.wait_until_finished()
         self._mngr.close()
 
 
@@ -142,5 +162,7 @@ def _unflat(abstract, flat: dict):
 
 
 def _abstract(x):
-    sharding = getattr(x, "sharding", None)
+    """x's shape and dtype, and its sharding (default: the default device), so that
+    restore gives device arrays: the state is saved as host (numpy) arrays."""
+    sharding = getattr(x, "sharding", None) or jax.sharding.SingleDeviceSharding(jax.devices()[0])
     return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
