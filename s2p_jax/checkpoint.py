@@ -1,10 +1,10 @@
 """Orbax checkpoints of the whole train state (agent, envs, replay, rngs) plus JSON metadata.
 
 Layout: `<run_dir>/checkpoints/<step>/{state,meta}` (orbax CheckpointManager,
-step = chunks done). A save copies the state to host memory and returns; orbax
-writes it in a background thread while the next chunk runs (the chunk donates
-the state's device buffers, so the copy comes first). A save, a read and `close`
-first wait for the write before them. The replay buffer is in the state, so a
+step = chunks done). A save returns once orbax has copied the state to host
+memory, and orbax writes it in a background thread while the next chunk runs
+(the chunk donates the state's device buffers: the copy comes first). A save, a
+read and `close` first wait for the write before them. The replay buffer is in the state, so a
 checkpoint is about the replay's size (replay.buffer_bytes), and the host holds
 one such copy while it is written.
 
@@ -55,14 +55,13 @@ class Checkpointer:
         return step
 
     def save(self, step: int, state, meta: dict, wait: bool = False) -> None:
-        """Copy `state` to host memory, then write it in the background (`wait`: and wait).
+        """Write `state` in the background (`wait`: and wait for it).
 
-        On return the caller may donate or delete the state's device buffers. An
+        orbax copies the arrays to host memory before it returns, so the caller
+        may then donate the state's device buffers (the next chunk does). An
         existing step is overwritten only by the same step number.
         """
-        self.wait_until_finished()             # one host copy at a time
-        host = {k: np.array(x, copy=True) for k, x in _flat(state).items()}
-        self._mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(host),
+        self._mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_flat(state)),
                                                        meta=ocp.args.JsonSave(meta)), force=True)
         if wait:
             self.wait_until_finished()
@@ -162,7 +161,5 @@ def _unflat(abstract, flat: dict):
 
 
 def _abstract(x):
-    """x's shape and dtype, and its sharding (default: the default device), so that
-    restore gives device arrays: the state is saved as host (numpy) arrays."""
-    sharding = getattr(x, "sharding", None) or jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    sharding = getattr(x, "sharding", None)
     return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
