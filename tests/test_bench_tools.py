@@ -343,3 +343,18 @@ def test_program_ops_are_counted_by_source_file():
     text = jax.jit(lambda d: mjx.kinematics(m, d)).lower(mjx.make_data(m)).as_text(debug_info=True)
     total, counts = programs.ops_by_source(text)
     assert counts["mjx:math.py"] + counts["mjx:smooth.py"] + counts["mjx:scan.py"] > total / 2
+
+
+def test_checkpoint_bench_times_both_modes_and_checks_the_last_save(tmp_path):
+    """`experiments.bench checkpoint`: per mode, one blocked time and one donated update per
+    save, and the last save restores the state it was given (not the one donated after it)."""
+    from experiments import validate
+    from experiments.bench import checkpoint as bench_checkpoint
+    out = bench_checkpoint.main(["--gb", "0.001", "--saves", "2", "--gap", "0",
+                                 "--dir", str(tmp_path), "--json", str(tmp_path / "ck.json")])
+    assert set(out["modes"]) == {"wait", "background"}
+    for row in out["modes"].values():
+        assert len(row["blocked_s"]) == len(row["update_s"]) == 2 and row["close_s"] >= 0
+    assert json.load(open(tmp_path / "ck.json"))["gb"] == 0.001
+    with pytest.raises(validate.UsageError, match="allowed: wait, background"):
+        bench_checkpoint.main(["--modes", "wait,later"])

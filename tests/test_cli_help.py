@@ -22,9 +22,9 @@ from experiments import validate
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODULES = ["run", "oracle", "plot", "serve", "probes.physics_sweep", "probes.insertion_probe",
            "probes.render_check", "bench.profile_trace", "bench.env", "bench.render", "bench.learner",
-           "bench.train", "bench.programs"]
+           "bench.train", "bench.programs", "bench.checkpoint"]
 TOOLS = ["camera_frames", "camera_rim", "gpu_runs", "yaw_probe"]
-BENCHES = ["env", "render", "learner", "train", "programs"]
+BENCHES = ["env", "render", "learner", "train", "programs", "checkpoint"]
 
 
 def _tool(name):

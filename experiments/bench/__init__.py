@@ -1,7 +1,7 @@
-"""Throughput benchmarks: `python -m experiments.bench {env,render,learner,train,programs} [flags]`.
+"""Throughput benchmarks: `python -m experiments.bench {env,render,learner,train,programs,checkpoint} [flags]`.
 
 Each sub-benchmark is its own module of this package (experiments.bench.env,
-.render, .learner, .train, .programs); flags after the name go to it
+.render, .learner, .train, .programs, .checkpoint); flags after the name go to it
 (`python -m experiments.bench env --help`). `experiments.bench.profile_trace`
 summarises a `--profile` trace. Numbers go to docs/benchmarks.md
 with device, date, command and config.
@@ -21,7 +21,8 @@ BENCHES = {"env": "control steps/s of the batched env (physics, no rendering)",
            "render": "frames/s of the JAX renderer",
            "learner": "ms, FLOPs and TFLOP/s per learner update",
            "train": "end-to-end training throughput and its split",
-           "programs": "the training programs' ops by source file (what their compiles are made of)"}
+           "programs": "the training programs' ops by source file (what their compiles are made of)",
+           "checkpoint": "seconds a checkpoint save holds up the training loop"}
 
 
 def add_config_flags(p: validate.Parser, task: str) -> None:
