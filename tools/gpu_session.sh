@@ -2,7 +2,7 @@
 # One device call: scripted-policy success on all tasks (compile-bound, run in
 # parallel), then the timing benchmarks one at a time. Usage on the device:
 #   bash tools/gpu_session.sh [sections...]   (default: oracle learner train)
-# sections: paper paperbg coldstart cmdbuf mps oracle learner variants convs one queue learnerprof quick control seedpick seedprof pair train seeds sweep
+# sections: paper paperbg coldstart ckpt cmdbuf mps oracle learner variants convs one queue learnerprof quick control seedpick seedprof pair train seeds sweep
 # Wheels, once per checkout: bash tools/device_wheels.sh (then carry [".whl"]).
 # (seedpick before pair or seeds: they run their seeds in the learner mode it found fastest;
 #  without it pair uses --seed_updates=auto, i.e. map on one GPU)
@@ -147,6 +147,9 @@ for s in $sections; do
       done
       wait
       head -1 "$out/oracle_square.txt"; for f in "$out"/oracle_*.txt; do grep -v "^task\|warp" "$f" | tail -1; done ;;
+    ckpt)  # issue 24: checkpoint saves of the paper run's replay size, each waited against written in the background
+      echo "== checkpoint saves ($(date +%T))"; timeout 150 python -m experiments.bench checkpoint --gb 1.7 --saves 3 \
+        --gap 10 --json "${BENCH_OUT:-$out}/checkpoint.json" 2>&1 | grep -v absl ;;
     learner) echo "== learner"; timeout 240 python -m experiments.bench learner 2>&1 | grep -v warp ;;
     quick)  # learner (S2P f32/bf16 + profile, DrQ-v2 bf16), then one 60K-frame S2P run
       echo "== learner"; timeout 120 python -m experiments.bench learner --agents s2p \

@@ -64,7 +64,7 @@ def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str) -> di
     calls = max(1, math.ceil(lease / CALL_S))
     env = (f'COMMIT={commit} PAPER_TASKS="{" ".join(tasks)}" PAPER_SEEDS="{" ".join(seeds)}"'
            + (f" PAPER_MAX={n}" if n < len(g) else "")
-           + f' PAPER_WITH=coldstart COLDSTART_UNTIL=eval COLDSTART_VARIANTS="{COLDSTART_VARIANTS}"')
+           + f' PAPER_WITH="coldstart ckpt" COLDSTART_UNTIL=eval COLDSTART_VARIANTS="{COLDSTART_VARIANTS}"')
     pack_at = int(min(CALL_S - 30, budget_s - START_S - MARGIN_S))   # the first call packs by then
     return {"runs": g[:n], "calls": calls,
             "command": f"{env} PAPER_PACK_AT={pack_at} bash tools/gpu_session.sh paperbg"}
