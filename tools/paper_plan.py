@@ -28,6 +28,7 @@ COMPILE_S = 180               # the compiles of runs started together
 FRAMES_PER_RUN = 61_440       # 24 chunks of 2,560 frames
 SHARED_FPS = 205              # env frames/s of runs sharing one GPU, at least
 COLDSTART_S = 230             # the cold-start A/B alone (each variant killed at its frame-0 eval)
+CKPT_S = 150                  # gpu_session.sh ckpt (bench checkpoint at the paper run's replay size)
 CALL_S = 600                  # one device command's limit
 REFUSED_UNDER_S = 300         # answered "too little ... to start another" at 254 s and 299 s left (90 s each)
 BASELINE = "26440e8"           # the cold-start A/B's baseline (before e349999), carried as the tree .t<commit>
@@ -57,9 +58,11 @@ def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str) -> di
     n = fits(budget_s, len(g))
     if n == 0:
         ok = budget_s >= START_S + COLDSTART_S + MARGIN_S
+        ckpt = budget_s >= START_S + COLDSTART_S + CKPT_S + MARGIN_S
         return {"runs": [], "calls": 1 if ok else 0, "command": (
             f'COLDSTART_UNTIL=eval COLDSTART_VARIANTS="{COLDSTART_VARIANTS}" timeout {COLDSTART_S} '
-            "bash tools/gpu_session.sh coldstart") if ok else None}
+            "bash tools/gpu_session.sh coldstart" + ("; bash tools/gpu_session.sh ckpt" if ckpt else ""))
+            if ok else None}
     lease = runs_cost_s(n) - START_S                        # seconds of commands on the machine
     calls = max(1, math.ceil(lease / CALL_S))
     env = (f'COMMIT={commit} PAPER_TASKS="{" ".join(tasks)}" PAPER_SEEDS="{" ".join(seeds)}"'
@@ -90,7 +93,8 @@ def main(argv=None) -> dict:
         return out
     names = ", ".join(f"{t} {m} s{s}" for s, t, m in out["runs"])
     print(f"{a.budget_s:.0f} s: " + (f"{len(out['runs'])} run(s), {names}; about {out['calls']} call(s)"
-                                     if names else "no run fits; the cold-start A/B alone"))
+                                     if names else "no run fits; the cold-start A/B alone"
+                                     + (" and the checkpoint bench" if "ckpt" in out["command"] else "")))
     print(out["command"])
     print(f'carry [".whl", ".t{BASELINE}"] (the A/B baseline tree: mkdir .t{BASELINE} && git archive {BASELINE} '
           f"mjx_envs s2p_jax experiments assets pyproject.toml | tar -x -C .t{BASELINE})")
