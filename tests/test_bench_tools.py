@@ -345,7 +345,7 @@ def test_program_ops_are_counted_by_source_file():
     assert counts["mjx:math.py"] + counts["mjx:smooth.py"] + counts["mjx:scan.py"] > total / 2
 
 
-def test_checkpoint_bench_times_both_modes_and_checks_the_last_save(tmp_path):
+def test_checkpoint_bench_times_both_modes_and_checks_the_last_save(tmp_path, monkeypatch):
     """`experiments.bench checkpoint`: per mode, one blocked time and one donated update per
     save, and the last save restores the state it was given (not the one donated after it)."""
     from experiments import validate
@@ -358,3 +358,10 @@ def test_checkpoint_bench_times_both_modes_and_checks_the_last_save(tmp_path):
     assert json.load(open(tmp_path / "ck.json"))["gb"] == 0.001
     with pytest.raises(validate.UsageError, match="allowed: wait, background"):
         bench_checkpoint.main(["--modes", "wait,later"])
+    # a save that wrote other bytes than it was given is caught
+    from s2p_jax import checkpoint
+    save = checkpoint.Checkpointer.save
+    monkeypatch.setattr(checkpoint.Checkpointer, "save", lambda self, step, state, meta, wait=False: save(
+        self, step, {**state, "replay": state["replay"] ^ 1}, meta, wait))
+    with pytest.raises(RuntimeError, match="other bytes"):
+        bench_checkpoint.time_saves(str(tmp_path / "bad"), 1000, 1, 0.0, wait=True)

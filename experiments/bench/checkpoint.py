@@ -54,9 +54,14 @@ def time_saves(directory: str, nbytes: int, saves: int, gap: float, wait: bool,
     t = time.perf_counter()
     ck.close()
     closed = time.perf_counter() - t
-    restored, _ = checkpoint.Checkpointer(directory, create=False).restore(jax.eval_shape(lambda: state))
-    if int(restored["step"]) != saves:                       # the last save's state, written intact
-        raise RuntimeError(f"checkpoint {saves - 1} holds step {int(restored['step'])}, expected {saves}")
+    reader = checkpoint.Checkpointer(directory, create=False)
+    restored, _ = reader.restore(jax.eval_shape(lambda: state))
+    reader.close()
+    # the last save holds the state it was given, not the one the donated update wrote after it
+    head = slice(0, min(nbytes, 1 << 20))
+    if int(restored["step"]) != saves or not bool(jnp.all(restored["replay"][head] + 1 == state["replay"][head])):
+        raise RuntimeError(f"checkpoint {saves - 1} holds step {int(restored['step'])}, expected {saves}, "
+                           "or other bytes than were saved")
     return {"blocked_s": blocked, "update_s": updates, "close_s": closed}
 
 
