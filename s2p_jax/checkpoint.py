@@ -4,9 +4,9 @@ Layout: `<run_dir>/checkpoints/<step>/{state,meta}` (orbax CheckpointManager,
 step = chunks done). A save returns once orbax has copied the state to host
 memory, and orbax writes it in a background thread while the next chunk runs
 (the chunk donates the state's device buffers: the copy comes first). A save, a
-read and `close` first wait for the write before them. The replay buffer is in the state, so a
-checkpoint is about the replay's size (replay.buffer_bytes), and the host holds
-one such copy while it is written.
+read and `close` first wait for the write before them. The replay buffer is in
+the state, so a checkpoint is about the replay's size (replay.buffer_bytes), and
+the host holds one such copy while it is written.
 
 The state is stored as a flat dict {leaf path: array} of its non-empty
 leaves: orbax refuses zero-size arrays (mjx.Data has several) and a flat dict
