@@ -1,7 +1,7 @@
 """Seconds a checkpoint save holds up the training loop: `python -m experiments.bench checkpoint`.
 
 A state of `--gb` GB (a uint8 buffer of `--fill` bytes, as the replay is about all
-of a run's checkpoint; the paper's S2P run: 1.7 GB per seed, docs/training.md) is saved
+of a run's checkpoint; the paper's S2P run: 2.0 GB, its config.json `replay_bytes`) is saved
 `--saves` times with `s2p_jax.checkpoint.Checkpointer`, each save followed by a
 donated jitted update of the whole state (what the next chunk does to the
 buffers) and `--gap` s of waiting (the rest of the chunks between checkpoints).
@@ -67,7 +67,7 @@ def time_saves(directory: str, nbytes: int, saves: int, gap: float, wait: bool,
 
 def build_parser():
     p = validate.Parser(prog="python -m experiments.bench checkpoint", description=__doc__)
-    p.add_argument("--gb", type=float, default=1.7, help="state size in GB (the paper's S2P run: 1.7)")
+    p.add_argument("--gb", type=float, default=2.0, help="state size in GB (the paper's S2P run: 2.0)")
     p.add_argument("--saves", type=int, default=3, help="saves per mode")
     p.add_argument("--gap", type=float, default=10.0, help="seconds between an update and the next save")
     p.add_argument("--modes", default=",".join(MODES), help=f"comma list of {', '.join(MODES)}")
