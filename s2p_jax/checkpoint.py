@@ -48,8 +48,8 @@ class Checkpointer:
 
     def _step(self, step: int | None) -> int:
         """`step` (the latest if None), once any write in progress is on disk."""
-        latest = self.latest_step()
-        step = latest if step is None else step
+        self.wait_until_finished()
+        step = self._mngr.latest_step() if step is None else step
         if step is None:
             raise CheckpointError(f"no checkpoint in {self.directory}")
         return step
