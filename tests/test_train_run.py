@@ -16,7 +16,7 @@ import sys
 import numpy as np
 import pytest
 
-from experiments import config, run, training, validate
+from experiments import config, run, rundir, training, validate
 
 TINY = ["--preset=smoke", "--task=square", "--frames=160", "--log_every=40", "--warmup_frames=40",
         "--num_expl_steps=20", "--eval_every=80", "--checkpoint_every=80", "--max_episode_steps=20",
@@ -411,6 +411,23 @@ def test_resume_falls_back_to_the_newest_checkpoint_that_restores(runs, tmp_path
     assert "checkpoint 2" in err and "resuming from checkpoint 0" in err
     assert _stable(_lines(d)) == _stable(_lines(runs["full"]))
     assert os.listdir(d / "unreadable_checkpoints")                   # kept aside, not deleted
+
+
+def test_resume_after_a_kill_during_a_background_save(runs, tmp_path):
+    """A kill while orbax writes checkpoint 2 in the background leaves only its temporary directory
+    (`2.orbax-checkpoint-tmp`, half written): resume ignores it, continues from 0, writes 2 again
+    where that directory stands, and ends identical to the uninterrupted run."""
+    d = tmp_path / "killed_mid_save"
+    shutil.copytree(f"{runs['root']}/stopped_copy", d)
+    ck = d / "checkpoints"
+    os.rename(ck / "2", ck / "2.orbax-checkpoint-tmp")
+    for dirpath, _, files in os.walk(ck / "2.orbax-checkpoint-tmp"):
+        for f in files[: len(files) // 2]:
+            os.remove(os.path.join(dirpath, f))
+    run.main(["--resume", f"--logdir={d}", "--no_progress"])
+    assert _stable(_lines(d)) == _stable(_lines(runs["full"]))
+    assert rundir.checkpoint_steps(str(ck)) == rundir.checkpoint_steps(os.path.join(runs["full"], "checkpoints"))
+    assert not (ck / "2.orbax-checkpoint-tmp").exists()               # the new save 2 went through it
 
 
 def test_a_second_resume_of_a_run_in_use_is_refused(runs, tmp_path):
