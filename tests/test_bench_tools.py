@@ -313,10 +313,11 @@ def test_paper_plan_keeps_the_runs_that_fit_the_budget(capsys):
     assert "PAPER_MAX=1" in one["command"] and one["calls"] == 1
     assert "PAPER_PACK_AT=570" in one["command"]
     assert "bash tools/gpu_session.sh coldstart" in paper_plan.plan(554, ["1"], ["x_shape"], "abc")["command"]
-    assert paper_plan.main(["300", "--tasks", "x_shape"])["command"] is None
-    out = capsys.readouterr().out
-    assert "too little" in out and "ask no more" not in out    # a start may still be granted
-    paper_plan.main(["299", "--tasks", "x_shape"])               # below it a request is refused, at a cost
+    capsys.readouterr()
+    assert paper_plan.main(["300", "--tasks", "x_shape"])["command"] == "bash tools/gpu_session.sh ckpt"
+    out = capsys.readouterr().out                              # a start may still be granted: the bench alone
+    assert "checkpoint bench alone" in out and '".t26440e8"' not in out
+    assert paper_plan.main(["299", "--tasks", "x_shape"])["command"] is None   # below it a request is refused, at a cost
     assert "ask no more" in capsys.readouterr().out
     for b in (1800, 1439, 1154, 764):   # each plan's runs fit the budget they were planned for
         n = len(paper_plan.plan(b, ["1", "2"], ["x_shape", "v_shape"], "abc")["runs"])

@@ -5,7 +5,8 @@
 A run's replay (2.0 GB) cannot leave the device machine, so a run must finish within the
 lease it starts in: the plan keeps the first N runs of gpu_session.sh's grid (seed outermost,
 then task, then S2P before DrQ-v2) that fit the budget, or, with too little for one run, the
-cold-start A/B alone. The costs are measured figures (docs/benchmarks.md, docs/learning.md):
+cold-start A/B (with the checkpoint bench where it fits), or, with too little for the A/B, the
+checkpoint bench alone. The costs are measured figures (docs/benchmarks.md, docs/learning.md):
 - one S2P run alone, cold, on an H100: 458 s (2cac196, 148 s of it to the frame-0 eval);
 - runs sharing one GPU: about 180 s of compiles together, then at least 205 env frames/s in all
   (an H100's S2P run alone: 61,440 frames in 300 s of chunks; six runs sharing an H200 made 234);
@@ -30,7 +31,7 @@ SHARED_FPS = 205              # env frames/s of runs sharing one GPU, at least
 COLDSTART_S = 230             # the cold-start A/B alone (each variant killed at its frame-0 eval)
 CKPT_S = 100                  # gpu_session.sh ckpt (bench checkpoint at the paper run's replay size, 2 saves a mode)
 CALL_S = 600                  # one device command's limit
-REFUSED_UNDER_S = 300         # answered "too little ... to start another" at 254 s and 299 s left (90 s each)
+REFUSED_UNDER_S = 300         # answered "too little ... to start another" at 254 s and 299 s (twice) left, 90 s each
 BASELINE = "26440e8"           # the cold-start A/B's baseline (before e349999), carried as the tree .t<commit>
 COLDSTART_VARIANTS = f".t{BASELINE}|;.|;.|--xla_gpu_autotune_level=0"
 
@@ -59,6 +60,8 @@ def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str) -> di
     if n == 0:
         ok = budget_s >= START_S + COLDSTART_S + MARGIN_S
         ckpt = budget_s >= START_S + COLDSTART_S + CKPT_S + MARGIN_S
+        if not ok and budget_s >= max(REFUSED_UNDER_S, START_S + CKPT_S + MARGIN_S):
+            return {"runs": [], "calls": 1, "command": "bash tools/gpu_session.sh ckpt"}   # the bench alone
         return {"runs": [], "calls": 1 if ok else 0, "command": (
             f'COLDSTART_UNTIL=eval COLDSTART_VARIANTS="{COLDSTART_VARIANTS}" timeout {COLDSTART_S} '
             "bash tools/gpu_session.sh coldstart" + ("; bash tools/gpu_session.sh ckpt" if ckpt else ""))
@@ -92,10 +95,17 @@ def main(argv=None) -> dict:
               f"({START_S + COLDSTART_S + MARGIN_S} s){refused}")
         return out
     names = ", ".join(f"{t} {m} s{s}" for s, t, m in out["runs"])
-    print(f"{a.budget_s:.0f} s: " + (f"{len(out['runs'])} run(s), {names}; about {out['calls']} call(s)"
-                                     if names else "no run fits; the cold-start A/B alone"
-                                     + (" and the checkpoint bench" if "ckpt" in out["command"] else "")))
+    if names:
+        what = f"{len(out['runs'])} run(s), {names}; about {out['calls']} call(s)"
+    elif "coldstart" not in out["command"]:
+        what = f"no run or cold-start A/B fits ({START_S + COLDSTART_S + MARGIN_S} s); the checkpoint bench alone"
+    else:
+        what = "no run fits; the cold-start A/B alone" + (" and the checkpoint bench" if "ckpt" in out["command"] else "")
+    print(f"{a.budget_s:.0f} s: {what}")
     print(out["command"])
+    if "coldstart" not in out["command"] and not names:
+        print('carry [".whl"]')
+        return out
     print(f'carry [".whl", ".t{BASELINE}"] (the A/B baseline tree: mkdir .t{BASELINE} && git archive {BASELINE} '
           f"mjx_envs s2p_jax experiments assets pyproject.toml | tar -x -C .t{BASELINE})")
     if out["calls"] > 1:
