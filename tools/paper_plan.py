@@ -95,15 +95,16 @@ def main(argv=None) -> dict:
               f"({START_S + COLDSTART_S + MARGIN_S} s){refused}")
         return out
     names = ", ".join(f"{t} {m} s{s}" for s, t, m in out["runs"])
+    bench_only = not names and "coldstart" not in out["command"]     # no A/B: its baseline tree stays behind
     if names:
         what = f"{len(out['runs'])} run(s), {names}; about {out['calls']} call(s)"
-    elif "coldstart" not in out["command"]:
+    elif bench_only:
         what = f"no run or cold-start A/B fits ({START_S + COLDSTART_S + MARGIN_S} s); the checkpoint bench alone"
     else:
         what = "no run fits; the cold-start A/B alone" + (" and the checkpoint bench" if "ckpt" in out["command"] else "")
     print(f"{a.budget_s:.0f} s: {what}")
     print(out["command"])
-    if "coldstart" not in out["command"] and not names:
+    if bench_only:
         print('carry [".whl"]')
         return out
     print(f'carry [".whl", ".t{BASELINE}"] (the A/B baseline tree: mkdir .t{BASELINE} && git archive {BASELINE} '
