@@ -2,6 +2,7 @@
 
     python -m experiments.plot RUN_DIR [RUN_DIR ...] --out=curves.png
     python -m experiments.plot RUN_DIR [RUN_DIR ...] --table     # the same numbers, as markdown
+    python -m experiments.plot RUN_DIR ... --table --at=15000,30000,45000,60000 --metric=eval_max_stage
 
 Each RUN_DIR is an experiments.run directory (config.json + metrics.jsonl);
 runs of the same task and method (e.g. separate seed runs) are pooled. With
@@ -9,6 +10,9 @@ MIN_SEEDS_FOR_CI or more seeds a curve is the seeds' mean with a percentile-boot
 95% confidence band (BOOTSTRAP_RESAMPLES resamples of the seeds, fixed RNG seed) over
 each seed as a thin line; with fewer, the mean with a +- std band. The gray dashed
 line marks mid-training, 30K of the paper's 60K frames, where it quotes its gaps.
+`--metric` is any numeric eval key the runs log (the stage reached, tip distances,
+action saturation: docs/training.md, `evaluate`); `--at` gives a table's rows at chosen
+frames, each seed's first eval at or after them.
 """
 from __future__ import annotations
 
@@ -28,7 +32,7 @@ COLORS = {"s2p_drqv2": "tab:red", "drqv2": "tab:blue", "s2p_sac": "tab:green", "
           "svea": "tab:purple"}
 
 
-METRICS = {"eval_success": "success rate (%)", "eval_return": "eval return"}
+METRICS = {"eval_success": "success rate (%)", "eval_return": "eval return"}   # axis labels; others: the key
 # matplotlib's Agg canvas formats (FigureCanvasBase.get_supported_filetypes), checked before drawing
 IMAGE_FORMATS = ("png", "pdf", "svg", "svgz", "eps", "ps", "jpg", "jpeg", "tif", "tiff", "webp", "pgf",
                  "raw", "rgba")
@@ -212,27 +216,29 @@ def group_runs(run_dirs, metric: str = "eval_success"):
     return groups, methods
 
 
-def table(run_dirs, metric: str = "eval_success") -> str:
+def table(run_dirs, metric: str = "eval_success", at=None) -> str:
     """One markdown table per task: each eval point, per method the seeds' values
     (s0 / s1 / ...) and their mean +- population std, and for a method with
     MIN_SEEDS_FOR_CI or more seeds the bootstrap CI of the mean at points where that
-    many have a value, as the plot draws them."""
+    many have a value, as the plot draws them. With `at` (frames), one row per entry:
+    each seed's first eval at or after it (evals fall on chunk ends: 15K is 15.4K at
+    2,560 frames a chunk), labelled with the eval frames taken; "-" where a seed has none."""
     groups, _ = group_runs(run_dirs, metric)
     out = []
     for task in sorted(groups):
         labels = sorted(l for l, c in groups[task].items() if c)
-        frames = sorted(set().union(*(f.tolist() for l in labels for f, _ in groups[task][l].values())))
         ci = {l: len(groups[task][l]) >= MIN_SEEDS_FOR_CI for l in labels}
         out += [f"{task}:", "", "| frames | " + " | ".join(
             f"{l} ({'/'.join(f's{s}' for s in sorted(groups[task][l]))}) | mean +- std"
             + (f" | {CI_LEVEL:.0%} CI" if ci[l] else "") for l in labels) + " |",
                 "|---:|" + "".join("---|---:|" + ("---:|" if ci[l] else "") for l in labels)]
-        by_seed = {l: [dict(zip(x.tolist(), y.tolist())) for _, (x, y) in sorted(groups[task][l].items())]
-                   for l in labels}                       # label -> per seed {frames: value}
-        for f in frames:
+        # label -> per seed {row: (eval frames, value)}
+        by_seed = {l: [_rows(x, y, at) for _, (x, y) in sorted(groups[task][l].items())] for l in labels}
+        rows = at if at is not None else sorted({r for l in labels for seed in by_seed[l] for r in seed})
+        for r in rows:
             cells = []
             for l in labels:
-                vals = [seed.get(f) for seed in by_seed[l]]
+                vals = [seed[r][1] if r in seed else None for seed in by_seed[l]]
                 got = [v for v in vals if v is not None]
                 cells.append(" / ".join("-" if v is None else f"{v:.2f}" for v in vals))
                 cells.append("-" if not got else f"{np.mean(got):.2f} +- {np.std(got):.2f}"
@@ -240,9 +246,23 @@ def table(run_dirs, metric: str = "eval_success") -> str:
                 if ci[l]:
                     lo, hi = bootstrap_ci(np.array(got)[:, None]) if len(got) >= MIN_SEEDS_FOR_CI else (None, None)
                     cells.append("-" if lo is None else f"[{lo[0]:.2f}, {hi[0]:.2f}]")
-            out.append(f"| {f / 1e3:.1f}K | " + " | ".join(cells) + " |")
+            if at is None:
+                head = f"{r / 1e3:.1f}K"
+            else:
+                taken = sorted({seed[r][0] for l in labels for seed in by_seed[l] if r in seed})
+                head = f"{r / 1e3:g}K (" + (", ".join(f"{t / 1e3:.1f}K" for t in taken) or "none") + ")"
+            out.append(f"| {head} | " + " | ".join(cells) + " |")
         out.append("")
     return "\n".join(out)
+
+
+def _rows(frames, values, at) -> dict:
+    """One seed's table rows, {row: (eval frames, value)}: every eval, or per entry of
+    `at` the first eval at or after it (none after the seed's last eval)."""
+    if at is None:
+        return {f: (f, v) for f, v in zip(frames.tolist(), values.tolist())}
+    idx = {a: int(np.searchsorted(frames, a)) for a in at}
+    return {a: (float(frames[i]), float(values[i])) for a, i in idx.items() if i < len(frames)}
 
 
 def line_styles(methods: dict) -> dict:
@@ -299,7 +319,7 @@ def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_succe
         ax.set_xlabel("frames (x1e3)")
         ax.grid(alpha=0.3)
     for ax in axes[:, 0]:
-        ax.set_ylabel(METRICS[metric])
+        ax.set_ylabel(METRICS.get(metric, metric))
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
     legend = {}                                        # every method of every panel, once
@@ -321,15 +341,40 @@ def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_succe
     return out
 
 
+def eval_keys(lines) -> set:
+    """The numeric eval keys (eval_*) that metrics lines hold: what --metric can name."""
+    return {k for x in lines for k, v in x.items()
+            if k.startswith("eval_") and isinstance(v, (int, float)) and not isinstance(v, bool)}
+
+
+def parse_at(text: str) -> list[float]:
+    """--at's frame counts, comma-separated, non-negative and increasing."""
+    try:
+        at = [float(t) for t in text.split(",")]
+    except ValueError:
+        at = None
+    if not at or any(not math.isfinite(a) or a < 0 for a in at) or at != sorted(set(at)):
+        raise validate.UsageError(f"--at={text}: use increasing non-negative frame counts, "
+                                  f"comma-separated (e.g. 15000,30000,45000,60000)")
+    return at
+
+
 def main(argv=None):
     p = validate.Parser(prog="python -m experiments.plot", description=__doc__.split("\n")[0])
     p.add_argument("run_dirs", nargs="+", help="experiments.run directories")
     p.add_argument("--out", default="success_curves.png", help="output image [default: success_curves.png]")
     p.add_argument("--title", default=None, help="figure title [default: none]")
-    p.add_argument("--metric", default="eval_success", choices=sorted(METRICS),
-                   help="curve to draw [default: eval_success]")
+    p.add_argument("--metric", default="eval_success",
+                   help="curve to draw: eval_success, eval_return or any numeric eval key the runs log "
+                        "(eval_max_stage, eval_tip_to_hole_mm, eval_action_sat_3, ...) [default: eval_success]")
     validate.bool_flag(p, "table", help="print the curves' numbers as markdown tables instead of drawing them")
+    p.add_argument("--at", default=None, metavar="F1,F2,...",
+                   help="with --table, one row per frame count: each seed's first eval at or after it "
+                        "[default: every eval]")
     args = p.parse_args(argv)
+    at = parse_at(args.at) if args.at is not None else None
+    if at is not None and not args.table:
+        raise validate.UsageError(f"--at={args.at} needs --table (the plot draws every eval)")
     for d in args.run_dirs:
         if not os.path.isfile(os.path.join(d, "metrics.jsonl")):
             raise validate.UsageError(f"{d} is not a run directory (no metrics.jsonl)")
@@ -340,10 +385,15 @@ def main(argv=None):
             raise validate.UsageError(f"--out={args.out}: unknown image format {ext!r}; allowed: "
                                       f"{', '.join(IMAGE_FORMATS)}")
     try:
+        logged = set()
         for d in args.run_dirs:          # every run readable before anything is drawn
             read_config(d)
-            read_metrics(os.path.join(d, "metrics.jsonl"), warn=lambda _: None)
-        print(table(args.run_dirs, args.metric) if args.table else plot(args.run_dirs, args.out, args.title, args.metric))
+            logged |= eval_keys(read_metrics(os.path.join(d, "metrics.jsonl"), warn=lambda _: None))
+        if args.metric not in logged | set(METRICS):
+            raise validate.UsageError(f"--metric={args.metric!r}: not an eval key of these runs; allowed: "
+                                      f"{', '.join(sorted(logged | set(METRICS)))}")
+        print(table(args.run_dirs, args.metric, at) if args.table
+              else plot(args.run_dirs, args.out, args.title, args.metric))
     except RunError as e:
         raise validate.UsageError(str(e)) from None
 

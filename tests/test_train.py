@@ -268,6 +268,14 @@ def test_plot_pools_seeds_per_task_and_method(tmp_path):
     assert ("| 40.0K | 0.67 / 0.72 / 0.77 | 0.72 +- 0.04 | [0.67, 0.77] | 1.00 / 1.00 / - | 1.00 +- 0.00 (n=2) "
             "| - |") in rows
     assert "| 60.0K | 1.00 / 1.00 / 1.00 | 1.00 +- 0.00 | [1.00, 1.00] | - / - / - | - | - |" in rows
+    # --at: each seed's first eval at or after each frame count (15K -> the 20K eval), labelled
+    # with the evals taken; none after a seed's last eval (S2P seed 2 stops at 30K)
+    rows = plot.table([str(cut), str(tmp_path / "square_drqv2")], at=[15_000, 30_000, 35_000, 70_000]).splitlines()
+    assert rows[4:8] == [
+        "| 15K (20.0K) | 0.33 / 0.38 / 0.43 | 0.38 +- 0.04 | [0.33, 0.43] | 0.67 / 0.72 / 0.77 | 0.72 +- 0.04 | [0.67, 0.77] |",
+        "| 30K (30.0K) | 0.50 / 0.55 / 0.60 | 0.55 +- 0.04 | [0.50, 0.60] | 1.00 / 1.00 / 1.00 | 1.00 +- 0.00 | [1.00, 1.00] |",
+        "| 35K (40.0K) | 0.67 / 0.72 / 0.77 | 0.72 +- 0.04 | [0.67, 0.77] | 1.00 / 1.00 / - | 1.00 +- 0.00 (n=2) | - |",
+        "| 70K (none) | - / - / - | - | - | - / - / - | - | - |"]
     # the mid-training line: 30K of the paper's 60K, also for runs cut at 30K; half a short run
     assert plot.mid_training(61_440) == plot.mid_training(30_720) == 30_000
     assert plot.mid_training(800) == 400
