@@ -10,9 +10,9 @@ MIN_SEEDS_FOR_CI or more seeds a curve is the seeds' mean with a percentile-boot
 95% confidence band (BOOTSTRAP_RESAMPLES resamples of the seeds, fixed RNG seed) over
 each seed as a thin line; with fewer, the mean with a +- std band. The gray dashed
 line marks mid-training, 30K of the paper's 60K frames, where it quotes its gaps.
-`--metric` is any numeric eval key the runs log (the stage reached, tip distances,
-action saturation: docs/training.md, `evaluate`); `--at` gives a table's rows at chosen
-frames, each seed's first eval at or after them.
+`--metric` is any numeric key the runs log (the evals' stage reached, tip distances and
+action saturation; the learner's losses and Q: docs/training.md, "Outputs"); `--at` gives
+a table's rows at chosen frames, each seed's first logged value at or after them.
 """
 from __future__ import annotations
 
@@ -221,7 +221,7 @@ def table(run_dirs, metric: str = "eval_success", at=None) -> str:
     (s0 / s1 / ...) and their mean +- population std, and for a method with
     MIN_SEEDS_FOR_CI or more seeds the bootstrap CI of the mean at points where that
     many have a value, as the plot draws them. With `at` (frames), one row per entry:
-    each seed's first eval at or after it (evals fall on chunk ends: 15K is 15.4K at
+    each seed's first value at or after it (evals fall on chunk ends: 15K is 15.4K at
     2,560 frames a chunk), labelled with the eval frames taken; "-" where a seed has none."""
     groups, _ = group_runs(run_dirs, metric)
     out = []
@@ -258,7 +258,7 @@ def table(run_dirs, metric: str = "eval_success", at=None) -> str:
 
 def _rows(frames, values, at) -> dict:
     """One seed's table rows, {row: (eval frames, value)}: every eval, or per entry of
-    `at` the first eval at or after it (none after the seed's last eval)."""
+    `at` the first value at or after it (none after the seed's last)."""
     if at is None:
         return {f: (f, v) for f, v in zip(frames.tolist(), values.tolist())}
     idx = {a: int(np.searchsorted(frames, a)) for a in at}
@@ -341,10 +341,15 @@ def plot(run_dirs, out: str, title: str | None = None, metric: str = "eval_succe
     return out
 
 
-def eval_keys(lines) -> set:
-    """The numeric eval keys (eval_*) that metrics lines hold: what --metric can name."""
+# metrics.jsonl's keys that place a line, not measure anything
+POSITION_KEYS = ("frames", "env_frames", "seed", "chunk")
+
+
+def metric_keys(lines) -> set:
+    """The numeric keys that metrics lines hold, bar their position: what --metric can name
+    (the evals' `eval_*`, the learner's `critic_loss`, `critic_q`, ...)."""
     return {k for x in lines for k, v in x.items()
-            if k.startswith("eval_") and isinstance(v, (int, float)) and not isinstance(v, bool)}
+            if k not in POSITION_KEYS and isinstance(v, (int, float)) and not isinstance(v, bool)}
 
 
 def parse_at(text: str) -> list[float]:
@@ -365,11 +370,11 @@ def main(argv=None):
     p.add_argument("--out", default="success_curves.png", help="output image [default: success_curves.png]")
     p.add_argument("--title", default=None, help="figure title [default: none]")
     p.add_argument("--metric", default="eval_success",
-                   help="curve to draw: eval_success, eval_return or any numeric eval key the runs log "
-                        "(eval_max_stage, eval_tip_to_hole_mm, eval_action_sat_3, ...) [default: eval_success]")
+                   help="curve to draw: eval_success, eval_return or any numeric key the runs log "
+                        "(eval_max_stage, eval_action_sat_3, critic_loss, ...) [default: eval_success]")
     validate.bool_flag(p, "table", help="print the curves' numbers as markdown tables instead of drawing them")
     p.add_argument("--at", default=None, metavar="F1,F2,...",
-                   help="with --table, one row per frame count: each seed's first eval at or after it "
+                   help="with --table, one row per frame count: each seed's first value at or after it "
                         "[default: every eval]")
     args = p.parse_args(argv)
     at = parse_at(args.at) if args.at is not None else None
@@ -388,9 +393,9 @@ def main(argv=None):
         logged = set()
         for d in args.run_dirs:          # every run readable before anything is drawn
             read_config(d)
-            logged |= eval_keys(read_metrics(os.path.join(d, "metrics.jsonl"), warn=lambda _: None))
+            logged |= metric_keys(read_metrics(os.path.join(d, "metrics.jsonl"), warn=lambda _: None))
         if args.metric not in logged | set(METRICS):
-            raise validate.UsageError(f"--metric={args.metric!r}: not an eval key of these runs; allowed: "
+            raise validate.UsageError(f"--metric={args.metric!r}: not a key these runs log; allowed: "
                                       f"{', '.join(sorted(logged | set(METRICS)))}")
         print(table(args.run_dirs, args.metric, at) if args.table
               else plot(args.run_dirs, args.out, args.title, args.metric))

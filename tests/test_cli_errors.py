@@ -164,7 +164,7 @@ CASES = [
     ("plot_out_format", lambda d: cli("plot", d["run"], f"--out={d['out_dir']}/a.nope"),
      "unknown image format 'nope'; allowed: png"),
     ("plot_metric", lambda d: cli("plot", d["run"], "--metric=loss"),
-     "--metric='loss': not an eval key of these runs; allowed: eval_return, eval_success"),
+     "--metric='loss': not a key these runs log; allowed: eval_return, eval_success"),
     ("plot_at_order", lambda d: cli("plot", d["run"], "--table", "--at=30000,15000"),
      "--at=30000,15000: use increasing non-negative frame counts, comma-separated"),
     ("plot_at_text", lambda d: cli("plot", d["run"], "--table", "--at=15K"),

@@ -276,6 +276,17 @@ def test_plot_pools_seeds_per_task_and_method(tmp_path):
         "| 30K (30.0K) | 0.50 / 0.55 / 0.60 | 0.55 +- 0.04 | [0.50, 0.60] | 1.00 / 1.00 / 1.00 | 1.00 +- 0.00 | [1.00, 1.00] |",
         "| 35K (40.0K) | 0.67 / 0.72 / 0.77 | 0.72 +- 0.04 | [0.67, 0.77] | 1.00 / 1.00 / - | 1.00 +- 0.00 (n=2) | - |",
         "| 70K (none) | - / - / - | - | - | - / - / - | - | - |"]
+    # --metric: any numeric key but a line's position; a learner key tabulates from its train lines
+    d = tmp_path / "losses"
+    d.mkdir()
+    (d / "config.json").write_text((tmp_path / "square_drqv2" / "config.json").read_text())
+    (d / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in [
+        {"frames": 0, "env_frames": 0, "seed": 0, "chunk": 0, "eval_success": 0.0, "critic_loss": None},
+        {"frames": 2560, "env_frames": 2560, "seed": 0, "chunk": 1, "critic_loss": 1.5, "running": True},
+        {"frames": 5120, "env_frames": 5120, "seed": 0, "chunk": 2, "critic_loss": 250.0}]))
+    assert plot.metric_keys(plot.read_metrics(str(d / "metrics.jsonl"))) == {"eval_success", "critic_loss"}
+    assert plot.table([str(d)], "critic_loss", at=[2000, 5120]).splitlines()[4:6] == [
+        "| 2K (2.6K) | 1.50 | 1.50 +- 0.00 |", "| 5.12K (5.1K) | 250.00 | 250.00 +- 0.00 |"]
     # the mid-training line: 30K of the paper's 60K, also for runs cut at 30K; half a short run
     assert plot.mid_training(61_440) == plot.mid_training(30_720) == 30_000
     assert plot.mid_training(800) == 400
