@@ -128,10 +128,18 @@ def test_td_target_critic_and_actor_loss_match_numpy(setup):
 
     # critic loss: sum_k mean (sum_s Q_{s,k} - y)^2
     actions = drqv2_core.split_action(spec, jnp.asarray(batch.action))
-    loss, _ = drqv2_core.critic_loss(spec, p["critic"], jnp.asarray(h, jnp.float32), actions, jnp.asarray(y_ref, jnp.float32))
-    ref = sum(np.mean((sum(np_q(p["critic"], s, k, h[:, s], np.asarray(actions[s]), a_max)
-                           for s in range(f)) - y_ref) ** 2) for k in range(2))
+    loss, qs = drqv2_core.critic_loss(spec, p["critic"], jnp.asarray(h, jnp.float32), actions, jnp.asarray(y_ref, jnp.float32))
+    q_ref = np.array([[np_q(p["critic"], s, k, h[:, s], np.asarray(actions[s]), a_max) for k in range(2)]
+                      for s in range(f)])                                          # (F, K, B)
+    ref = sum(np.mean((q_ref[:, k].sum(0) - y_ref) ** 2) for k in range(2))
     np.testing.assert_allclose(loss, ref, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(qs, q_ref, rtol=1e-4, atol=1e-5)
+    # the logged Q: the summed Q's mean, and (S2P) each stream's, which the loss does not pin
+    m = drqv2_core.q_metrics(qs)
+    assert sorted(m) == ["critic_q"] + [f"critic_q_{s}" for s in range(f) if f > 1]
+    np.testing.assert_allclose(m["critic_q"], q_ref.sum(0).mean(), rtol=1e-4, atol=1e-5)
+    for s in range(f if f > 1 else 0):
+        np.testing.assert_allclose(m[f"critic_q_{s}"], q_ref[s].mean(), rtol=1e-4, atol=1e-5)
 
     # actor loss: -mean sum_s min_k Q_{s,k}(h_s, a~_s)
     key2 = jax.random.key(8)

@@ -219,9 +219,18 @@ def td_target(spec: AgentSpec, params, target_critic, h_next, reward, discount, 
 
 
 def critic_loss(spec: AgentSpec, critic_params, h, actions, y):
-    """sum_k mean_B (sum_s Q_{s,k}(h_s, a_s) - y)^2."""
-    q = critic_q(spec, critic_params, h, actions).sum(axis=0)         # (K, B)
-    return _td_loss(q, y), q
+    """sum_k mean_B (sum_s Q_{s,k}(h_s, a_s) - y)^2, and Q per stream (F, K, B)."""
+    qs = critic_q(spec, critic_params, h, actions)                    # (F, K, B)
+    return _td_loss(qs.sum(axis=0), y), qs
+
+
+def q_metrics(qs) -> dict:
+    """`critic_q` (the mean summed Q) of Q per stream (F, K, B); with several streams also
+    `critic_q_<s>`, each stream's mean: the loss fixes only their sum, so these show the split."""
+    out = {"critic_q": qs.sum(axis=0).mean()}
+    if qs.shape[0] > 1:
+        out.update({f"critic_q_{s}": qs[s].mean() for s in range(qs.shape[0])})
+    return out
 
 
 def _td_loss(q, y):
@@ -264,7 +273,7 @@ def _update_keys(rng):
 def critic_step(state, obs, actions, y):
     """One Adam step of L_Q on {encoder, critic} (the encoder learns from the critic
     only). Returns the new {encoder, critic}, their Adam state, L_Q, the features
-    h of obs (detached, for the actor step) and Q (K, B)."""
+    h of obs (detached, for the actor step) and Q per stream (F, K, B)."""
     return critic_step_views(state, ((obs, 1.0),), actions, y)[:5]
 
 
@@ -274,7 +283,7 @@ def critic_step_views(state, views, actions, y):
     target y. The views go through the encoder and critic as one concatenated
     batch (SVEA's code); a view of (static) weight 0 is not computed, so
     ((obs, 1.0), (strong, 0.0)) is exactly `critic_step(obs)`. Returns critic_step's
-    outputs (h and Q of the first view) and the unweighted L_Q of each view."""
+    outputs (h and Q per stream (F, K, B) of the first view) and the unweighted L_Q of each view."""
     spec = state.spec
     views = tuple((o, w) for o, w in views if w != 0)
     n = len(views)
@@ -283,14 +292,14 @@ def critic_step_views(state, views, actions, y):
         obs = views[0][0] if n == 1 else jnp.concatenate([o for o, _ in views])
         h = encode(spec, p["encoder"], obs)
         if n == 1:
-            loss, q = critic_loss(spec, p["critic"], h, actions, y)
-            return views[0][1] * loss, (h, q, loss[None])
+            loss, qs = critic_loss(spec, p["critic"], h, actions, y)
+            return views[0][1] * loss, (h, qs, loss[None])
         acts = tuple(jnp.concatenate([a] * n) for a in actions)
-        q = critic_q(spec, p["critic"], h, acts).sum(axis=0)          # (K, n B)
-        q = q.reshape(q.shape[0], n, -1)                              # (K, n, B)
-        losses = _td_loss(q, y)                                       # (n,)
+        qs = critic_q(spec, p["critic"], h, acts)                     # (F, K, n B)
+        qs = qs.reshape(*qs.shape[:2], n, -1)                         # (F, K, n, B)
+        losses = _td_loss(qs.sum(axis=0), y)                          # (n,)
         b = y.shape[0]
-        return sum(w * losses[i] for i, (_, w) in enumerate(views)), (h[:b], q[:, 0], losses)
+        return sum(w * losses[i] for i, (_, w) in enumerate(views)), (h[:b], qs[:, :, 0], losses)
 
     cp = {"encoder": state.params["encoder"], "critic": state.params["critic"]}
     (l_q, (h, q, losses)), g = jax.value_and_grad(c_loss, has_aux=True)(cp)
@@ -327,7 +336,7 @@ def learn(state: AgentState, batch: replay_lib.Batch, k_tgt, k_act, step, views=
         params={"encoder": cp["encoder"], "actor": actor_params, "critic": cp["critic"]},
         target_critic=polyak(state.target_critic, cp["critic"], c.tau),
         critic_opt=critic_opt, actor_opt=actor_opt)
-    metrics = {"critic_loss": l_q, "actor_loss": l_pi, "critic_q": q.mean(),
+    metrics = {"critic_loss": l_q, "actor_loss": l_pi, **q_metrics(q),
                "critic_target_q": y.mean(), "batch_reward": batch.reward.mean(),
                "stddev": std}
     if len(views) > 1:

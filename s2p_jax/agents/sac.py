@@ -191,7 +191,7 @@ def learn_step(losses: Losses, state: SACState, batch: replay_lib.Batch, k_tgt, 
                 "log_alpha": log_alpha},
         target_critic=drqv2_core.polyak(state.target_critic, cp["critic"], c.tau),
         critic_opt=critic_opt, actor_opt=actor_opt, alpha_opt=alpha_opt)
-    metrics = {"critic_loss": l_q, "actor_loss": l_pi, "alpha_loss": l_a, "critic_q": q.mean(),
+    metrics = {"critic_loss": l_q, "actor_loss": l_pi, "alpha_loss": l_a, **drqv2_core.q_metrics(q),
                "critic_target_q": y.mean(), "batch_reward": batch.reward.mean(),
                **losses.metrics(spec, log_alpha, aux, batch)}
     return new, metrics
