@@ -375,7 +375,7 @@ def main(argv=None):
     validate.bool_flag(p, "table", help="print the curves' numbers as markdown tables instead of drawing them")
     p.add_argument("--at", default=None, metavar="F1,F2,...",
                    help="with --table, one row per frame count: each seed's first value at or after it "
-                        "[default: every eval]")
+                        "[default: every logged value]")
     args = p.parse_args(argv)
     at = parse_at(args.at) if args.at is not None else None
     if at is not None and not args.table:
