@@ -18,6 +18,7 @@ checkpoint bench alone. The costs are measured figures (docs/benchmarks.md, docs
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import subprocess
@@ -34,6 +35,7 @@ CALL_S = 600                  # one device command's limit
 REFUSED_UNDER_S = 300         # answered "too little ... to start another" at 254 s and 299 s (twice) left, 90 s each
 BASELINE = "26440e8"           # the cold-start A/B's baseline (before e349999), carried as the tree .t<commit>
 COLDSTART_VARIANTS = f".t{BASELINE}|;.|;.|--xla_gpu_autotune_level=0"
+WITH_AB = [".whl", f".t{BASELINE}"]   # what a call with the cold-start A/B carries
 
 
 def grid(seeds: list[str], tasks: list[str], methods=("s2p_drqv2", "drqv2")) -> list[tuple[str, str, str]]:
@@ -60,9 +62,9 @@ def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str) -> di
     if n == 0:
         ok = budget_s >= START_S + COLDSTART_S + MARGIN_S
         ckpt = budget_s >= START_S + COLDSTART_S + CKPT_S + MARGIN_S
-        if not ok and budget_s >= max(REFUSED_UNDER_S, START_S + CKPT_S + MARGIN_S):
-            return {"runs": [], "calls": 1, "command": "bash tools/gpu_session.sh ckpt"}   # the bench alone
-        return {"runs": [], "calls": 1 if ok else 0, "command": (
+        if not ok and budget_s >= max(REFUSED_UNDER_S, START_S + CKPT_S + MARGIN_S):   # the bench alone
+            return {"runs": [], "calls": 1, "command": "bash tools/gpu_session.sh ckpt", "carry": [".whl"]}
+        return {"runs": [], "calls": 1 if ok else 0, "carry": WITH_AB, "command": (
             f'COLDSTART_UNTIL=eval COLDSTART_VARIANTS="{COLDSTART_VARIANTS}" timeout {COLDSTART_S} '
             "bash tools/gpu_session.sh coldstart" + ("; bash tools/gpu_session.sh ckpt" if ckpt else ""))
             if ok else None}
@@ -72,7 +74,7 @@ def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str) -> di
            + (f" PAPER_MAX={n}" if n < len(g) else "")
            + f' PAPER_WITH="coldstart ckpt" COLDSTART_UNTIL=eval COLDSTART_VARIANTS="{COLDSTART_VARIANTS}"')
     pack_at = int(min(CALL_S - 30, budget_s - START_S - MARGIN_S))   # the first call packs by then
-    return {"runs": g[:n], "calls": calls,
+    return {"runs": g[:n], "calls": calls, "carry": WITH_AB,
             "command": f"{env} PAPER_PACK_AT={pack_at} bash tools/gpu_session.sh paperbg"}
 
 
@@ -95,7 +97,7 @@ def main(argv=None) -> dict:
               f"({START_S + COLDSTART_S + MARGIN_S} s){refused}")
         return out
     names = ", ".join(f"{t} {m} s{s}" for s, t, m in out["runs"])
-    bench_only = not names and "coldstart" not in out["command"]     # no A/B: its baseline tree stays behind
+    bench_only = f".t{BASELINE}" not in out["carry"]                # no A/B: its baseline tree stays behind
     if names:
         what = f"{len(out['runs'])} run(s), {names}; about {out['calls']} call(s)"
     elif bench_only:
@@ -104,11 +106,11 @@ def main(argv=None) -> dict:
         what = "no run fits; the cold-start A/B alone" + (" and the checkpoint bench" if "ckpt" in out["command"] else "")
     print(f"{a.budget_s:.0f} s: {what}")
     print(out["command"])
+    print("carry " + json.dumps(out["carry"]) + ("" if bench_only else (
+        f" (the A/B baseline tree: mkdir .t{BASELINE} && git archive {BASELINE} "
+        f"mjx_envs s2p_jax experiments assets pyproject.toml | tar -x -C .t{BASELINE})")))
     if bench_only:
-        print('carry [".whl"]')
         return out
-    print(f'carry [".whl", ".t{BASELINE}"] (the A/B baseline tree: mkdir .t{BASELINE} && git archive {BASELINE} '
-          f"mjx_envs s2p_jax experiments assets pyproject.toml | tar -x -C .t{BASELINE})")
     if out["calls"] > 1:
         print("then the same command again within 30 s of each reply; the last call adds PAPER_STOP=1 "
               "and PAPER_PACK_AT a little under the budget_left_s its reply's lease gives")
