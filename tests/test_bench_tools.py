@@ -366,3 +366,33 @@ def test_checkpoint_bench_times_both_modes_and_checks_the_last_save(tmp_path, mo
         self, step, {**state, "replay": state["replay"] ^ 1}, meta, wait))
     with pytest.raises(RuntimeError, match="other bytes"):
         bench_checkpoint.time_saves(str(tmp_path / "bad"), 1000, 1, 0.0, wait=True)
+
+
+def test_coldstart_variants_pass_xla_flags_without_a_blank(tmp_path):
+    """gpu_session.sh coldstart: a variant with no flags and no XLA_FLAGS in the environment runs with
+    XLA_FLAGS unset (XLA aborts on " ", reading it as a flag file); flags join with one space."""
+    import subprocess
+
+    repo = os.path.join(os.path.dirname(__file__), "..")
+    stubs, site = tmp_path / "bin", tmp_path / "site"
+    stubs.mkdir()
+    (stubs / "python").write_text('#!/bin/bash\n[ -n "${XLA_FLAGS+x}" ] && echo "[$XLA_FLAGS]" || echo unset\n')
+    (stubs / "nvidia-smi").write_text("#!/bin/bash\necho stub\n")
+    for f in stubs.iterdir():
+        f.chmod(0o755)
+    script = open(os.path.join(repo, "tools", "gpu_session.sh")).read()
+    script = script.replace("/tmp/site", str(site)).replace("$(ls .whl | md5sum | cut -c1-8)", "stub")
+    (tmp_path / "gpu_session.sh").write_text(script)
+    site.mkdir()
+    (site / ".wheels-stub").write_text("")                       # skip the wheel install
+    for given, want in ((None, ["unset", "[--xla_gpu_autotune_level=0]"]),
+                        ("--xla_dump_to=/d", ["[--xla_dump_to=/d]", "[--xla_dump_to=/d --xla_gpu_autotune_level=0]"])):
+        out = tmp_path / f"out{bool(given)}"
+        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        env.update(PATH=f"{stubs}:{env['PATH']}", OUT=str(out), COLDSTART_VARIANTS=".|;.|--xla_gpu_autotune_level=0")
+        if given:
+            env["XLA_FLAGS"] = given
+        subprocess.run(["bash", str(tmp_path / "gpu_session.sh"), "coldstart"], cwd=repo, env=env, check=True,
+                       capture_output=True, timeout=60)
+        got = [(out / f"coldstart{tag}.txt").read_text().strip() for tag in ("", "_autotunelevel0")]
+        assert got == want

@@ -109,8 +109,11 @@ for s in $sections; do
         tag=${tag:+_$tag}; seen[$tag.]=$(( ${seen[$tag.]:-0} + 1 )); [ ${seen[$tag.]} -gt 1 ] && tag=${tag}_r${seen[$tag.]}
         cs_dir=/tmp/coldstart$tag; rm -rf "$cs_dir"; mkdir -p "$cs_dir"
         echo "== coldstart$tag: tree $tree, XLA_FLAGS '$flags' ($(date +%T))"
-        (cd "$tree" && PYTHONPATH=/tmp/site:$PWD S2P_JAX_CACHE=$cs_dir/cache XLA_FLAGS="${XLA_FLAGS:-} $flags" \
-          XLA_PYTHON_CLIENT_PREALLOCATE=false exec python -m experiments.run --task=x_shape \
+        # the environment's flags and the variant's, joined without a blank: XLA reads a value not starting
+        # with "--" (" " from two empty ones) as a flag file's name and aborts
+        xf=$(echo ${XLA_FLAGS:-} $flags)
+        (cd "$tree" && if [ -n "$xf" ]; then export XLA_FLAGS="$xf"; else unset XLA_FLAGS; fi
+         PYTHONPATH=/tmp/site:$PWD S2P_JAX_CACHE=$cs_dir/cache XLA_PYTHON_CLIENT_PREALLOCATE=false exec python -m experiments.run --task=x_shape \
           --method=s2p_drqv2 --frames=60000 --eval_every=5000 --eval_episodes=20 --logdir=$cs_dir/run --no_progress \
           --stop_after_chunks=1) > "$bo/coldstart$tag.txt" 2>&1 &
         cs_pids+=($!); cs_tags+=("$tag")
