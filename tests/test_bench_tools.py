@@ -309,12 +309,13 @@ def test_paper_plan_keeps_the_runs_that_fit_the_budget(capsys):
     assert counts == {1800: 4, 1439: 3, 1154: 2, 764: 1, 554: 0}
     full = paper_plan.plan(1800, ["1", "2"], ["x_shape"], "abc")
     assert "PAPER_MAX" not in full["command"] and "COMMIT=abc" in full["command"] and full["calls"] >= 2
+    assert "PAPER_WAVE=2 " in full["command"] and 'PAPER_AFTER="cmdbuf"' in full["command"]   # seed 2 loads seed 1's programs
     one = paper_plan.plan(764, ["1", "2"], ["x_shape"], "abc")
-    assert "PAPER_MAX=1" in one["command"] and one["calls"] == 1
-    assert "PAPER_PACK_AT=570" in one["command"]
+    assert "PAPER_MAX=1" in one["command"] and one["calls"] == 1 and "PAPER_WAVE" not in one["command"]
+    assert "PAPER_PACK_AT=554" in one["command"]                                # 764 s less a start and the margin
     assert "bash tools/gpu_session.sh coldstart" in paper_plan.plan(554, ["1"], ["x_shape"], "abc")["command"]
     capsys.readouterr()
-    assert paper_plan.main(["300", "--tasks", "x_shape"])["command"] == "bash tools/gpu_session.sh ckpt"
+    assert paper_plan.main(["310", "--tasks", "x_shape"])["command"] == "bash tools/gpu_session.sh ckpt"
     out = capsys.readouterr().out                              # a start may still be granted: the bench alone
     assert "checkpoint bench alone" in out and '".t26440e8"' not in out
     assert paper_plan.main(["299", "--tasks", "x_shape"])["command"] is None   # below it a request is refused, at a cost

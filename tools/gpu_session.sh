@@ -48,7 +48,7 @@ for s in $sections; do
       # each call sleeps to PAPER_PACK_AT s, then packs what the runs have written (OUT/paper_<call>.tar.gz);
       # PAPER_STOP=1 sends SIGTERM (each run checkpoints after its chunk) and packs their final state
       # (the last call: PAPER_PACK_AT a little under the budget_left_s that the previous reply's lease gave)
-      # PAPER_WITH="sections": run once, right after the runs start, while they compile
+      # PAPER_WITH="sections": run once, right after the runs start, while they compile; PAPER_AFTER: see PAPER_STOP
       # PAPER_UNTIL=F: each run stops (checkpointed) at F frames, breadth first; the call packs early when all have;
       # then PAPER_RESUME=1 PAPER_UNTIL=60000 takes them on
       # PAPER_FIRST="sections": run once before the runs start, on the idle GPU (e.g. mps, which leaves CUDA MPS on
@@ -74,7 +74,15 @@ for s in $sections; do
         [ -n "$(ls "$bg/bench")" ] && tar -czf "$out/paper_bench.tar.gz" -C "$bg" bench
       fi
       if [ "${PAPER_STOP:-0}" = 1 ]; then
-        sleep $(( ${PAPER_PACK_AT:-400} - SECONDS > 0 ? ${PAPER_PACK_AT:-400} - SECONDS : 0 ))
+        # to PAPER_PACK_AT s, or until every run has ended; then PAPER_AFTER="sections" in the time left
+        # (killed at PAPER_PACK_AT; their files: OUT/paper_after.tar.gz), e.g. cmdbuf on the GPU the runs freed
+        while [ $SECONDS -lt ${PAPER_PACK_AT:-400} ] && pgrep -f "tools/gpu_runs.py" > /dev/null; do sleep 5; done
+        if [ -n "${PAPER_AFTER:-}" ] && ! pgrep -f "tools/gpu_runs.py" > /dev/null && [ $(( ${PAPER_PACK_AT:-400} - SECONDS )) -gt 60 ]; then
+          echo "== paperbg call $call: runs ended; $PAPER_AFTER until ${PAPER_PACK_AT:-400} s ($(date +%T))"; mkdir -p "$bg/after"
+          BENCH_OUT="$bg/after" timeout -k 5 $(( ${PAPER_PACK_AT:-400} - SECONDS )) bash tools/gpu_session.sh $PAPER_AFTER 2>&1 \
+            | tee "$bg/after/paper_after.txt"; pkill -KILL -f "experiments.bench" || true   # (a section's own timeout
+          tar -czf "$out/paper_after.tar.gz" -C "$bg" after                                # runs in a group of its own)
+        fi
         echo "== paperbg call $call: SIGTERM to the runs ($(date +%T))"; pkill -TERM -f "experiments.run" || true
         while pgrep -f "tools/gpu_runs.py" > /dev/null && [ $SECONDS -lt ${PAPER_KILL_AT:-560} ]; do sleep 2; done
         pkill -KILL -f "experiments.run" || true; sleep 5
@@ -90,7 +98,7 @@ for s in $sections; do
       i=0; for f in "" "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
                $([ "${CMDBUF_WITH_OFF:-1}" = 1 ] && echo "--xla_gpu_enable_command_buffer="); do
         i=$((i + 1)); echo "== learner, XLA_FLAGS='$f' ($(date +%T))"
-        XLA_FLAGS="$f" XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 150 python -m experiments.bench learner \
+        env ${f:+XLA_FLAGS="$f"} XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 150 python -m experiments.bench learner \
           --agents s2p --updates 128 --no_flops 2>&1 | grep -v warp | tee "${BENCH_OUT:-$out}/cmdbuf_$i.txt" | tail -4
       done; echo "== cmdbuf done ($(date +%T))" ;;
     coldstart)  # issue 24: the paper's S2P run on x_shape with an empty compilation cache (its log: per-program

@@ -8,10 +8,11 @@ then task, then S2P before DrQ-v2) that fit the budget, or, with too little for 
 cold-start A/B (with the checkpoint bench where it fits), or, with too little for the A/B, the
 checkpoint bench alone. The costs are measured figures (docs/benchmarks.md, docs/learning.md):
 - one S2P run alone, cold, on an H100: 458 s (2cac196, 148 s of it to the frame-0 eval);
-- runs sharing one GPU: about 180 s of compiles together, then at least 205 env frames/s in all
-  (an H100's S2P run alone: 61,440 frames in 300 s of chunks; six runs sharing an H200 made 234);
-- a start that succeeds takes about 90 s of the budget (a failed one costs as much), and the
-  calls' turnover and packing about 40 s;
+- runs sharing one GPU: 269-275 s of compiles (four runs beside the cold-start A/B's three, H100,
+  bbd09b0), then at least 205 env frames/s in all (an H100's S2P run alone: 61,440 frames in
+  300 s of chunks; six runs sharing an H200 made 234, four sharing an H100 233);
+- a failed start costs about 90 s of the budget; one that succeeds took 167 s of the first
+  call's held time beyond its command (2026-12-23); the calls' turnover and packing about 40 s;
 - under about 300 s left a request is refused as too little (though `status` may still say
   `can_start_another: true`) and costs 90 s.
 """
@@ -23,16 +24,18 @@ import math
 import os
 import subprocess
 
-START_S = 90                  # a machine start, out of the budget
+START_S = 170                 # a machine start that succeeds, out of the budget (167 s, 2026-12-23)
+FAILED_START_S = 90           # one that fails
 MARGIN_S = 40                 # the calls' transfers, packing and warm-window gaps
 ALONE_S = 458                 # one cold S2P run alone, H100
-COMPILE_S = 180               # the compiles of runs started together
+COMPILE_S = 275               # the compiles of runs started together, the A/B beside them
 FRAMES_PER_RUN = 61_440       # 24 chunks of 2,560 frames
 SHARED_FPS = 205              # env frames/s of runs sharing one GPU, at least
 COLDSTART_S = 230             # the cold-start A/B alone (each variant killed at its frame-0 eval)
 CKPT_S = 100                  # gpu_session.sh ckpt (bench checkpoint at the paper run's replay size, 2 saves a mode)
 CALL_S = 600                  # one device command's limit
 REFUSED_UNDER_S = 300         # answered "too little ... to start another" at 254 s and 299 s (twice) left, 90 s each
+AFTER = "cmdbuf"              # the last call's sections once the runs have ended (gpu_session.sh PAPER_AFTER)
 BASELINE = "26440e8"           # the cold-start A/B's baseline (before e349999), carried as the tree .t<commit>
 COLDSTART_VARIANTS = f".t{BASELINE}|;.|;.|--xla_gpu_autotune_level=0"
 WITH_AB = [".whl", f".t{BASELINE}"]   # what a call with the cold-start A/B carries
@@ -70,9 +73,12 @@ def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str) -> di
             if ok else None}
     lease = runs_cost_s(n) - START_S                        # seconds of commands on the machine
     calls = max(1, math.ceil(lease / CALL_S))
+    per_seed = 2 * len(tasks)                                # a seed's runs: its programs, once compiled,
+    wave = f" PAPER_WAVE={per_seed}" if n > per_seed else ""   # load from the cache for the next seed's
     env = (f'COMMIT={commit} PAPER_TASKS="{" ".join(tasks)}" PAPER_SEEDS="{" ".join(seeds)}"'
-           + (f" PAPER_MAX={n}" if n < len(g) else "")
-           + f' PAPER_WITH="coldstart ckpt" COLDSTART_UNTIL=eval COLDSTART_VARIANTS="{COLDSTART_VARIANTS}"')
+           + (f" PAPER_MAX={n}" if n < len(g) else "") + wave
+           + f' PAPER_WITH="coldstart ckpt" COLDSTART_UNTIL=eval COLDSTART_VARIANTS="{COLDSTART_VARIANTS}"'
+           + f' PAPER_AFTER="{AFTER}"')
     pack_at = int(min(CALL_S - 30, budget_s - START_S - MARGIN_S))   # the first call packs by then
     return {"runs": g[:n], "calls": calls, "carry": WITH_AB,
             "command": f"{env} PAPER_PACK_AT={pack_at} bash tools/gpu_session.sh paperbg"}
@@ -92,7 +98,7 @@ def main(argv=None) -> dict:
     out = plan(a.budget_s, a.seeds.split(), a.tasks.split(), a.commit)
     if out["command"] is None:
         refused = (f"; under about {REFUSED_UNDER_S} s a request is refused as 'too little device-machine "
-                   f"time' and still costs a start's {START_S} s: ask no more") if a.budget_s < REFUSED_UNDER_S else ""
+                   f"time' and still costs a failed start's {FAILED_START_S} s: ask no more") if a.budget_s < REFUSED_UNDER_S else ""
         print(f"{a.budget_s:.0f} s: too little for a start and the cold-start A/B "
               f"({START_S + COLDSTART_S + MARGIN_S} s){refused}")
         return out
@@ -113,7 +119,8 @@ def main(argv=None) -> dict:
         return out
     if out["calls"] > 1:
         print("then the same command again within 30 s of each reply; the last call adds PAPER_STOP=1 "
-              "and PAPER_PACK_AT a little under the budget_left_s its reply's lease gives")
+              "and PAPER_PACK_AT a little under the budget_left_s its reply's lease gives (once the runs "
+              f"end it runs PAPER_AFTER's {AFTER} until then)")
     return out
 
 
