@@ -159,7 +159,8 @@ for s in $sections; do
       wait
       head -1 "$out/oracle_square.txt"; for f in "$out"/oracle_*.txt; do grep -v "^task\|warp" "$f" | tail -1; done ;;
     ckpt)  # issue 24: checkpoint saves of the paper run's replay size, each waited against written in the background
-      echo "== checkpoint saves ($(date +%T))"; timeout 100 python -m experiments.bench checkpoint --gb 2.0 --saves 2 \
+      # (no preallocation: it runs beside the paper runs in PAPER_WITH, where it asked for 59 GiB and failed)
+      echo "== checkpoint saves ($(date +%T))"; XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 100 python -m experiments.bench checkpoint --gb 2.0 --saves 2 \
         --gap 5 --json "${BENCH_OUT:-$out}/checkpoint.json" 2>&1 | grep -v absl ;;
     learner) echo "== learner"; timeout 240 python -m experiments.bench learner 2>&1 | grep -v warp ;;
     quick)  # learner (S2P f32/bf16 + profile, DrQ-v2 bf16), then one 60K-frame S2P run
