@@ -94,12 +94,13 @@ for s in $sections; do
       fi
       cp "$bg/gpu_util.csv" "$bg/gpu_runs.out" "$bg/env_info.txt" "$out/" 2>/dev/null; tail -3 "$bg/gpu_util.csv" ;;
     cmdbuf)  # issue 24: S2P update (128 per scan, the loop's count) under XLA's command-buffer settings
-      # (CMDBUF_WITH_OFF=0 skips the third, command buffers off)
+      # (CMDBUF_WITH_OFF=0 skips the third, command buffers off), each with per-leaf and flat Adam
       i=0; for f in "" "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
                $([ "${CMDBUF_WITH_OFF:-1}" = 1 ] && echo "--xla_gpu_enable_command_buffer="); do
         i=$((i + 1)); echo "== learner, XLA_FLAGS='$f' ($(date +%T))"
         env ${f:+XLA_FLAGS="$f"} XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 150 python -m experiments.bench learner \
-          --agents s2p --updates 128 --no_flops 2>&1 | grep -v warp | tee "${BENCH_OUT:-$out}/cmdbuf_$i.txt" | tail -4
+          --agents s2p --updates 128 --no_flops --flat_optimizer=false,true --json "${BENCH_OUT:-$out}/cmdbuf_$i.json" \
+          2>&1 | grep -v warp | tee "${BENCH_OUT:-$out}/cmdbuf_$i.txt" | tail -4
       done; echo "== cmdbuf done ($(date +%T))" ;;
     coldstart)  # issue 24: the paper's S2P run on x_shape with an empty compilation cache (its log: per-program
       # trace / compile s on this device), stopped after its first chunk, or COLDSTART_UNTIL=eval: killed once its

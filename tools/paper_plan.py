@@ -4,7 +4,10 @@
 
 A run's replay (2.0 GB) cannot leave the device machine, so a run must finish within the
 lease it starts in: the plan keeps the first N runs of gpu_session.sh's grid (seed outermost,
-then task, then S2P before DrQ-v2) that fit the budget, or, with too little for one run, the
+then task, then S2P before DrQ-v2) that fit the budget, started one seed's runs at a time
+(the next seed's load their programs from the compilation cache), with the cold-start A/B
+in their compile window and the command-buffer / flat-Adam bench (`cmdbuf`) in the last
+call once they have ended; or, with too little for one run, the
 cold-start A/B (with the checkpoint bench where it fits), or, with too little for the A/B, the
 checkpoint bench alone. The costs are measured figures (docs/benchmarks.md, docs/learning.md):
 - one S2P run alone, cold, on an H100: 458 s (2cac196, 148 s of it to the frame-0 eval);
@@ -77,7 +80,7 @@ def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str) -> di
     wave = f" PAPER_WAVE={per_seed}" if n > per_seed else ""   # load from the cache for the next seed's
     env = (f'COMMIT={commit} PAPER_TASKS="{" ".join(tasks)}" PAPER_SEEDS="{" ".join(seeds)}"'
            + (f" PAPER_MAX={n}" if n < len(g) else "") + wave
-           + f' PAPER_WITH="coldstart ckpt" COLDSTART_UNTIL=eval COLDSTART_VARIANTS="{COLDSTART_VARIANTS}"'
+           + f' PAPER_WITH="coldstart" COLDSTART_UNTIL=eval COLDSTART_VARIANTS="{COLDSTART_VARIANTS}"'
            + f' PAPER_AFTER="{AFTER}"')
     pack_at = int(min(CALL_S - 30, budget_s - START_S - MARGIN_S))   # the first call packs by then
     return {"runs": g[:n], "calls": calls, "carry": WITH_AB,

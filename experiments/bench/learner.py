@@ -4,6 +4,7 @@
     python -m experiments.bench learner --quick        # CPU smoke run
     python -m experiments.bench learner --conv_dtype float32,bfloat16 --augment_at_gather=false,true
     python -m experiments.bench learner --precision default,float32 --profile /tmp/prof
+    python -m experiments.bench learner --agents s2p --flat_optimizer=false,true
 
 Times `update_many` (sample -> augment -> critic -> actor -> Polyak, in one
 lax.scan of --updates updates, state donated), block_until_ready, compile
@@ -95,21 +96,23 @@ def bench_one(agent: str, conv_dtype: str, conv_impl: str, batch: int, res: int,
               updates: int, repeats: int, precision: str = "default",
               profile_dir: str | None = None, flops: bool = True,
               augment_at_gather: bool | None = None, num_seeds: int = 1,
-              seed_updates: str = "vmap") -> dict:
+              seed_updates: str = "vmap", flat_optimizer: bool | None = None) -> dict:
     """Time one config; `precision` is jax_default_matmul_precision for f32
     convs and dots ('default' = the backend's choice, TF32 on recent GPUs)."""
     with (contextlib.nullcontext() if precision == "default"
           else jax.default_matmul_precision(precision)):
         return _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, precision,
-                          profile_dir, flops, augment_at_gather, num_seeds, seed_updates)
+                          profile_dir, flops, augment_at_gather, num_seeds, seed_updates, flat_optimizer)
 
 
 def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, precision, profile_dir,
-               flops, augment_at_gather, num_seeds, seed_updates):
+               flops, augment_at_gather, num_seeds, seed_updates, flat_optimizer):
     cfg = dataclasses.replace(drqv2_core.DrQV2Config(), batch_size=batch, conv_dtype=conv_dtype,
                               conv_impl=conv_impl)
     if augment_at_gather is not None:
         cfg = dataclasses.replace(cfg, augment_at_gather=augment_at_gather)
+    if flat_optimizer is not None:
+        cfg = dataclasses.replace(cfg, flat_optimizer=flat_optimizer)
     spec = agent_spec(agent, res, cfg)
     agent_mod = AGENTS[agent]
     state = agent_mod.init(jax.random.key(0), spec)
@@ -148,7 +151,7 @@ def _bench_one(agent, conv_dtype, conv_impl, batch, res, updates, repeats, preci
             state, m = compiled(state, rb, jax.random.key(99), step)
             jax.block_until_ready((state, m))
     return dict(agent=agent, conv_dtype=conv_dtype, conv_impl=conv_impl, precision=precision,
-                augment_at_gather=cfg.augment_at_gather, num_seeds=num_seeds,
+                augment_at_gather=cfg.augment_at_gather, flat_optimizer=cfg.flat_optimizer, num_seeds=num_seeds,
                 seed_updates=seed_updates if num_seeds > 1 else "-",
                 batch=batch, res=res, updates=updates, ms=ms, gflop=flops / 1e9,
                 tflops=num_seeds * flops / (ms * 1e-3) / 1e12,
@@ -175,6 +178,9 @@ def build_parser():
                        help="the random shift as a crop in the replay gather (frames stored padded) or on "
                             "the sampled batch; --augment_at_gather=false,true times both "
                             "[default: the agent config's]")
+    validate.bool_flag(p, "flat_optimizer", default=None, sweep=True,
+                       help="Adam on one raveled vector per optimiser (optax.flatten) or per leaf; "
+                            "--flat_optimizer=false,true times both [default: the agent config's]")
     p.add_argument("--num_seeds", default="1",
                    help="comma list: seeds vmapped in one update (per-seed agent and replay, as the "
                         "train loop); ms is per vmapped update, TFLOP/s counts all seeds")
@@ -205,27 +211,30 @@ def main(argv=None):
         if m not in train.SEED_UPDATES:
             p.error(f"--seed_updates {m!r}: use one of {', '.join(train.SEED_UPDATES)}")
     gathers = a.augment_at_gather or [None]      # None: the agent config's default
-    hdr = f"{'agent':7} {'seeds':>5} {'mode':4} {'conv':9} {'impl':8} {'gather':6} {'precision':13} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
+    flats = a.flat_optimizer or [None]
+    hdr = f"{'agent':7} {'seeds':>5} {'mode':4} {'conv':9} {'impl':8} {'gather':6} {'adam':4} {'precision':13} {'ms/upd':>9} {'GFLOP/upd':>10} {'TFLOP/s':>8} {'compile_s':>9}"
     print(hdr)
     print("-" * len(hdr))
     rows = []
     for agent in a.agents.split(","):
         for impl in impls:
             for dt in a.conv_dtype.split(","):
-                combos = [(x, y, int(z), m) for x in a.precision.split(",")
-                          for y in gathers
+                combos = [(x, y, fl, int(z), m) for x in a.precision.split(",")
+                          for y in gathers for fl in flats
                           for z in a.num_seeds.split(",")
                           for m in (a.seed_updates.split(",") if int(z) > 1 else ["-"])]
-                for prec, g, ns, mode in combos:
+                for prec, g, fl, ns, mode in combos:
                     gname = {None: "default", True: "on", False: "off"}[g]
                     pdir = (os.path.join(a.profile, f"{agent}_{impl}_{dt}_{prec}_{gname}"
-                                         + (f"_x{ns}{mode}" if ns > 1 else "")) if a.profile else None)
+                                         + ("_flat" if fl else "") + (f"_x{ns}{mode}" if ns > 1 else ""))
+                            if a.profile else None)
                     r = bench_one(agent, dt, impl, a.batch, a.res, a.updates, a.repeats, prec,
                                   pdir, a.flops, g, ns,
-                                  mode if ns > 1 else "vmap")
+                                  mode if ns > 1 else "vmap", fl)
                     rows.append(r)
                     gather = "on" if r["augment_at_gather"] else "off"
-                    print(f"{r['agent']:7} {ns:5d} {mode:4} {r['conv_dtype']:9} {r['conv_impl']:8} {gather:6} {prec:13} "
+                    adam = "flat" if r["flat_optimizer"] else "leaf"
+                    print(f"{r['agent']:7} {ns:5d} {mode:4} {r['conv_dtype']:9} {r['conv_impl']:8} {gather:6} {adam:4} {prec:13} "
                           f"{r['ms']:9.2f} {r['gflop']:10.2f} {r['tflops']:8.3f} {r['compile_s']:9.1f}"
                           + ("" if r["finite"] else "  (non-finite loss!)"), flush=True)
                     if pdir:

@@ -52,6 +52,7 @@ class DrQV2Config:
     conv_dtype: str = "float32"                         # "bfloat16" to measure
     conv_impl: str = "xla"                              # "im2col": fast in lax.scan on CPU
     augment_at_gather: bool = True                      # store frames padded; shift = crop at gather (faster, same function)
+    flat_optimizer: bool = False                        # Adam on one raveled vector per optimiser (`adam`)
 
     @classmethod
     def of(cls, config: "DrQV2Config | None"):
@@ -155,6 +156,14 @@ def actor_mu(spec: AgentSpec, actor_params, stream: int, h):
     return modules(spec)[1][stream].apply({"params": actor_params[stream]}, h)
 
 
+def adam(config: DrQV2Config) -> optax.GradientTransformation:
+    """Every agent's optimiser, Adam(lr). `flat_optimizer`: the same per-element arithmetic
+    on each optimiser's parameters raveled into one vector (`optax.flatten`), a few
+    kernels per update where per-leaf Adam has one or two per leaf (GPU launch overhead)."""
+    opt = optax.adam(config.lr)
+    return optax.flatten(opt) if config.flat_optimizer else opt
+
+
 def polyak(target, online, tau: float):
     return jax.tree.map(lambda t, o: t + tau * (o - t), target, online)
 
@@ -174,7 +183,7 @@ def init(rng: jax.Array, spec: AgentSpec) -> AgentState:
     critic_params = jax.vmap(lambda k: critic.init(k, h, a0)["params"])(
         jax.random.split(k_crit, spec.num_streams))
     params = {"encoder": enc_params, "actor": actor_params, "critic": critic_params}
-    opt = optax.adam(spec.config.lr)
+    opt = adam(spec.config)
     return AgentState(
         params=params, target_critic=jax.tree.map(jnp.copy, critic_params),  # own buffers: donatable
         critic_opt=opt.init({"encoder": enc_params, "critic": critic_params}),
@@ -303,7 +312,7 @@ def critic_step_views(state, views, actions, y):
 
     cp = {"encoder": state.params["encoder"], "critic": state.params["critic"]}
     (l_q, (h, q, losses)), g = jax.value_and_grad(c_loss, has_aux=True)(cp)
-    upd, critic_opt = optax.adam(spec.config.lr).update(g, state.critic_opt, cp)
+    upd, critic_opt = adam(spec.config).update(g, state.critic_opt, cp)
     return optax.apply_updates(cp, upd), critic_opt, l_q, jax.lax.stop_gradient(h), q, losses
 
 
@@ -315,7 +324,7 @@ def learn(state: AgentState, batch: replay_lib.Batch, k_tgt, k_act, step, views=
     the actor learns on the first. With several, metrics add critic_loss_<name>.
     """
     spec, c = state.spec, state.spec.config
-    opt = optax.adam(c.lr)
+    opt = adam(c)
     obs, next_obs = batch.obs, batch.next_obs
     std = linear_schedule(c.stddev_schedule, step)
     actions = split_action(spec, batch.action)

@@ -76,7 +76,7 @@ def new_state(rng: jax.Array, spec: AgentSpec, init_actor, num_alpha: int) -> SA
     h = jnp.zeros_like(drqv2_core.encode(spec, base.params["encoder"], dummy))
     actor_params = init_actor(k_act, h)
     log_alpha = jnp.full((num_alpha,), math.log(spec.config.init_temperature), jnp.float32)
-    opt = optax.adam(spec.config.lr)
+    opt = drqv2_core.adam(spec.config)
     return SACState(params={**base.params, "actor": actor_params, "log_alpha": log_alpha},
                     target_critic=base.target_critic, critic_opt=base.critic_opt,
                     actor_opt=opt.init(actor_params), alpha_opt=opt.init(log_alpha), spec=spec)
@@ -169,7 +169,7 @@ def learn_step(losses: Losses, state: SACState, batch: replay_lib.Batch, k_tgt, 
     (+encoder) step, then the actor and temperature steps on the detached features and
     the updated critic, then Polyak."""
     spec, c = state.spec, state.spec.config
-    opt = optax.adam(c.lr)
+    opt = drqv2_core.adam(c)
     actions = drqv2_core.split_action(spec, batch.action)
     params = state.params
     h_next = jax.lax.stop_gradient(drqv2_core.encode(spec, params["encoder"], batch.next_obs))
