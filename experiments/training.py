@@ -267,8 +267,9 @@ def precompile(b: Built, cfg: RunConfig, log: Callable[[str], None] | None = Non
 
     The three are independent given the state's shapes (jax.eval_shape), and
     each carries the MJX physics and the renderer; compiled one after the other
-    they were most of a run's start-up. Tracing stays serial (Python), the XLA
-    compiles overlap. Single-device only (sharded programs compile lazily);
+    they were most of a run's start-up. Tracing stays serial (Python); each XLA
+    compile starts as soon as its program is traced, the longest (run_chunk)
+    first, so the later traces overlap it. Single-device only (sharded programs compile lazily);
     S2P_JAX_SERIAL_COMPILE=1 turns it off. Memoised in `b.compiled`. `log` (default:
     stderr) gets the compile notice: what the silent minutes are, then how long they took.
     """
@@ -280,18 +281,22 @@ def precompile(b: Built, cfg: RunConfig, log: Callable[[str], None] | None = Non
     guess = _COLD_COMPILE["cpu" if jax.default_backend() == "cpu" else "gpu"]
     log(f"tracing and compiling the training programs (init, evaluate, run_chunk): {guess} on a "
         f"first run; cached in {compile_cache.cache_dir()}, a rerun of this config loads them in seconds")
-    lowered, traced = {}, {}
-    for name, fn in lowerings(b, cfg).items():
-        t = time.time()
-        lowered[name] = fn()
-        traced[name] = time.time() - t
-    with ThreadPoolExecutor(len(lowered)) as pool:
-        futures = {k: pool.submit(_timed_compile, low) for k, low in lowered.items()}
+    lower, traced, futures = lowerings(b, cfg), {}, {}
+    with ThreadPoolExecutor(len(lower)) as pool:
+        for name in sorted(lower, key=_COMPILE_ORDER.index):
+            t = time.time()
+            low = lower[name]()
+            traced[name] = time.time() - t
+            futures[name] = pool.submit(_timed_compile, low)
         _report_compile(futures, t0, log)
         done = {k: f.result() for k, f in futures.items()}
     b.compiled.update({k: exe for k, (exe, _) in done.items()})
     log("  per program, trace / compile s (compiles overlap): " + ", ".join(
-        f"{k} {traced[k]:.1f} / {done[k][1]:.1f}" for k in lowered))
+        f"{k} {traced[k]:.1f} / {done[k][1]:.1f}" for k in lower))
+
+
+# Longest compile first (docs/benchmarks.md: run_chunk, then evaluate, then init, on CPU and GPU)
+_COMPILE_ORDER = ("run_chunk", "evaluate", "init")
 
 
 def _timed_compile(lowered):
