@@ -283,7 +283,7 @@ def precompile(b: Built, cfg: RunConfig, log: Callable[[str], None] | None = Non
         f"first run; cached in {compile_cache.cache_dir()}, a rerun of this config loads them in seconds")
     lower, traced, futures = lowerings(b, cfg), {}, {}
     with ThreadPoolExecutor(len(lower)) as pool:
-        for name in sorted(lower, key=_COMPILE_ORDER.index):
+        for name in sorted(lower, key=lambda k: _COMPILE_ORDER.index(k) if k in _COMPILE_ORDER else len(_COMPILE_ORDER)):
             t = time.time()
             low = lower[name]()
             traced[name] = time.time() - t
