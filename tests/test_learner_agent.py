@@ -246,18 +246,16 @@ def test_augment_at_gather_is_the_same_update(make):
         um(drqv2_core.init(jax.random.key(0), plain), wrong, jax.random.key(5), 100, 1)
 
 
-@pytest.mark.parametrize("agent", ["s2p", "s2p_sac"])   # drqv2 learns by the S2P code path
+@pytest.mark.parametrize("agent", ["s2p_drqv2", "s2p_sac"])   # drqv2 learns by the S2P code path
 def test_flat_optimizer_is_the_same_update(agent):
     """`flat_optimizer` (Adam on one raveled vector, optax.flatten) changes the optimiser
     state's layout, not the update: params and metrics after 3 updates agree with per-leaf Adam."""
     from s2p_jax.agents import s2p_sac
-    mods = {"s2p": (s2p_drqv2, lambda c: s2p_drqv2.make_spec(OBS, config=c)),
-            "s2p_sac": (s2p_sac, lambda c: s2p_sac.make_spec(OBS, config=c))}
-    mod, make = mods[agent]
+    mod = {"s2p_drqv2": s2p_drqv2, "s2p_sac": s2p_sac}[agent]
+    base = mod.make_spec(OBS, config=CFG)
     runs = []
     for flat in (False, True):
-        spec = make(dataclasses.replace(mod.make_spec(OBS, config=CFG).config if agent == "s2p_sac" else CFG,
-                                        flat_optimizer=flat))
+        spec = dataclasses.replace(base, config=dataclasses.replace(base.config, flat_optimizer=flat))
         state = mod.init(jax.random.key(0), spec)
         runs.append((state, jax.jit(mod.update_many, static_argnums=4)(state, _filled_replay(spec),
                                                                       jax.random.key(5), 100, 3)))

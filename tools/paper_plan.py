@@ -76,7 +76,7 @@ def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str) -> di
             if ok else None}
     lease = runs_cost_s(n) - START_S                        # seconds of commands on the machine
     calls = max(1, math.ceil(lease / CALL_S))
-    per_seed = 2 * len(tasks)                                # a seed's runs: its programs, once compiled,
+    per_seed = len(grid(seeds[:1], tasks))                   # a seed's runs: its programs, once compiled,
     wave = f" PAPER_WAVE={per_seed}" if n > per_seed else ""   # load from the cache for the next seed's
     env = (f'COMMIT={commit} PAPER_TASKS="{" ".join(tasks)}" PAPER_SEEDS="{" ".join(seeds)}"'
            + (f" PAPER_MAX={n}" if n < len(g) else "") + wave
