@@ -139,7 +139,7 @@ class AgentGroup:
     augment_at_gather: bool = field(_AGENT.augment_at_gather, "store replay frames edge-padded so the random "
                                     "shift is a crop in the replay gather (same function and draws; faster)")
     flat_optimizer: bool = field(_AGENT.flat_optimizer, "run Adam on each optimiser's parameters raveled into "
-                                 "one vector (optax.flatten): the same arithmetic in fewer GPU kernels")
+                                 "one vector (optax.flatten): the same arithmetic in fewer GPU kernels; false: per-leaf Adam")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -347,7 +347,7 @@ def check_fields(cfg: RunConfig) -> None:
 # ------------------------------------------------------------------ config.json
 
 # Values older runs ran under for leaves added since, by the name their flat config.json
-# would have used: a leaf added later gets its line here.
+# would have used: a leaf added later gets its line here (flat and nested config.json alike).
 OLD_RUN_VALUES = {
     "augment_at_gather": False,         # before the option: unpadded replay frames
     "complete_dist_mm": 1.0,            # the paper's eps_f
@@ -355,7 +355,7 @@ OLD_RUN_VALUES = {
     "camera_mount": "bracket_v1",       # the first bracket
     "clearance_mm": 1.25,               # shapes.DEFAULT_CLEARANCE, unchanged since the first env
     "lr": 1e-4,                         # DrQV2Config.lr, unless config.json's "agent" says otherwise
-    "flat_optimizer": False,            # per-leaf Adam, the only one before the option
+    "flat_optimizer": False,            # per-leaf Adam, the only one before the option (default since 2026-12-24)
 }
 
 
@@ -392,6 +392,8 @@ def from_json(saved: dict, agent: dict | None = None) -> RunConfig:
     else:
         items = [(k, v) for k, v in saved.items() if k not in GROUPS]
         items += [(f"{g}.{k}", v) for g in GROUPS for k, v in (saved.get(g) or {}).items()]
+        present = {k for k, _ in items}   # a leaf added since the tree was saved: as it ran then
+        items += [(_dotted(k), v) for k, v in OLD_RUN_VALUES.items() if _dotted(k) not in present]
     return from_values(normalize({k: v for k, v in items if k in LEAVES}))
 
 

@@ -305,22 +305,24 @@ def test_paper_plan_keeps_the_runs_that_fit_the_budget(capsys):
     assert -1 < loops[0] < loops[1] < loops[2]          # the grid order the plan counts on
     assert paper_plan.grid(["1", "2"], ["x_shape"])[:3] == [
         ("1", "x_shape", "s2p_drqv2"), ("1", "x_shape", "drqv2"), ("2", "x_shape", "s2p_drqv2")]
-    counts = {b: len(paper_plan.plan(b, ["1", "2"], ["x_shape"], "abc")["runs"]) for b in (1800, 1439, 1154, 764, 554)}
-    assert counts == {1800: 4, 1439: 3, 1154: 2, 764: 1, 554: 0}
+    counts = {b: len(paper_plan.plan(b, ["1", "2"], ["x_shape"], "abc")["runs"]) for b in (1800, 1500, 1200, 764, 554)}
+    assert counts == {1800: 4, 1500: 3, 1200: 2, 764: 1, 554: 0}
     full = paper_plan.plan(1800, ["1", "2"], ["x_shape"], "abc")
     assert "PAPER_MAX" not in full["command"] and "COMMIT=abc" in full["command"] and full["calls"] >= 2
-    assert "PAPER_WAVE=2 " in full["command"] and 'PAPER_AFTER="cmdbuf"' in full["command"]   # seed 2 loads seed 1's programs
+    assert "PAPER_WAVE=2 " in full["command"] and 'PAPER_AFTER="flagsab"' in full["command"]   # seed 2 loads seed 1's programs
     one = paper_plan.plan(764, ["1", "2"], ["x_shape"], "abc")
     assert "PAPER_MAX=1" in one["command"] and one["calls"] == 1 and "PAPER_WAVE" not in one["command"]
-    assert "PAPER_PACK_AT=554" in one["command"]                                # 764 s less a start and the margin
+    assert "PAPER_PACK_AT=459" in one["command"]                                # 764 s less a start and the margin
     assert "bash tools/gpu_session.sh coldstart" in paper_plan.plan(554, ["1"], ["x_shape"], "abc")["command"]
     capsys.readouterr()
-    assert paper_plan.main(["310", "--tasks", "x_shape"])["command"] == "bash tools/gpu_session.sh ckpt"
+    assert paper_plan.main(["420", "--tasks", "x_shape"])["command"] == "bash tools/gpu_session.sh ckpt"
     out = capsys.readouterr().out                              # a start may still be granted: the bench alone
     assert "checkpoint bench alone" in out and '".t26440e8"' not in out
     assert paper_plan.main(["299", "--tasks", "x_shape"])["command"] is None   # below it a request is refused, at a cost
     assert "ask no more" in capsys.readouterr().out
-    for b in (1800, 1439, 1154, 764):   # each plan's runs fit the budget they were planned for
+    assert paper_plan.main(["400", "--tasks", "x_shape"])["command"] is None   # not even a start and the bench
+    capsys.readouterr()
+    for b in (1800, 1500, 1200, 764):   # each plan's runs fit the budget they were planned for
         n = len(paper_plan.plan(b, ["1", "2"], ["x_shape", "v_shape"], "abc")["runs"])
         assert paper_plan.runs_cost_s(n) <= b < paper_plan.runs_cost_s(n + 1)
 
@@ -369,31 +371,55 @@ def test_checkpoint_bench_times_both_modes_and_checks_the_last_save(tmp_path, mo
         bench_checkpoint.time_saves(str(tmp_path / "bad"), 1000, 1, 0.0, wait=True)
 
 
-def test_coldstart_variants_pass_xla_flags_without_a_blank(tmp_path):
-    """gpu_session.sh coldstart: a variant with no flags and no XLA_FLAGS in the environment runs with
-    XLA_FLAGS unset (XLA aborts on " ", reading it as a flag file); flags join with one space."""
-    import subprocess
-
-    repo = os.path.join(os.path.dirname(__file__), "..")
+def _stub_session(tmp_path):
+    """gpu_session.sh copied beside stub `python` (prints XLA_FLAGS, or "unset") and `nvidia-smi`,
+    its wheel install skipped; returns (script, environment without XLA_FLAGS, stubs first on PATH)."""
     stubs, site = tmp_path / "bin", tmp_path / "site"
     stubs.mkdir()
     (stubs / "python").write_text('#!/bin/bash\n[ -n "${XLA_FLAGS+x}" ] && echo "[$XLA_FLAGS]" || echo unset\n')
     (stubs / "nvidia-smi").write_text("#!/bin/bash\necho stub\n")
     for f in stubs.iterdir():
         f.chmod(0o755)
+    repo = os.path.join(os.path.dirname(__file__), "..")
     script = open(os.path.join(repo, "tools", "gpu_session.sh")).read()
     script = script.replace("/tmp/site", str(site)).replace("$(ls .whl | md5sum | cut -c1-8)", "stub")
     (tmp_path / "gpu_session.sh").write_text(script)
     site.mkdir()
     (site / ".wheels-stub").write_text("")                       # skip the wheel install
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["PATH"] = f"{stubs}:{env['PATH']}"
+    return tmp_path / "gpu_session.sh", env
+
+
+def _run_section(script, env, section):
+    import subprocess
+    repo = os.path.join(os.path.dirname(__file__), "..")
+    subprocess.run(["bash", str(script), section], cwd=repo, env=env, check=True, capture_output=True, timeout=60)
+
+
+def test_coldstart_variants_pass_xla_flags_without_a_blank(tmp_path):
+    """gpu_session.sh coldstart: a variant with no flags and no XLA_FLAGS in the environment runs with
+    XLA_FLAGS unset (XLA aborts on " ", reading it as a flag file); flags join with one space."""
+    script, base = _stub_session(tmp_path)
     for given, want in ((None, ["unset", "[--xla_gpu_autotune_level=0]"]),
                         ("--xla_dump_to=/d", ["[--xla_dump_to=/d]", "[--xla_dump_to=/d --xla_gpu_autotune_level=0]"])):
         out = tmp_path / f"out{bool(given)}"
-        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-        env.update(PATH=f"{stubs}:{env['PATH']}", OUT=str(out), COLDSTART_VARIANTS=".|;.|--xla_gpu_autotune_level=0")
+        env = dict(base, OUT=str(out), COLDSTART_VARIANTS=".|;.|--xla_gpu_autotune_level=0")
         if given:
             env["XLA_FLAGS"] = given
-        subprocess.run(["bash", str(tmp_path / "gpu_session.sh"), "coldstart"], cwd=repo, env=env, check=True,
-                       capture_output=True, timeout=60)
+        _run_section(script, env, "coldstart")
         got = [(out / f"coldstart{tag}.txt").read_text().strip() for tag in ("", "_autotunelevel0")]
         assert got == want
+
+
+@pytest.mark.parametrize("flags_ab, want", [
+    (None, ["unset", "[--xla_gpu_autotune_level=0]"]),          # the default: none, then the cold-start flag
+    (";--a;--b --c", ["unset", "[--a]", "[--b --c]"])])
+def test_flagsab_runs_the_learner_bench_under_each_item(tmp_path, flags_ab, want):
+    script, env = _stub_session(tmp_path)
+    env["OUT"] = str(tmp_path / "out")
+    if flags_ab is not None:
+        env["FLAGS_AB"] = flags_ab
+    _run_section(script, env, "flagsab")
+    got = sorted((tmp_path / "out").glob("flagsab_*.txt"))
+    assert [f.read_text().strip() for f in got] == want

@@ -122,6 +122,19 @@ def test_static_key_leaves_out_seed_schedule_and_paths():
         assert a.replace(**change).static_key() != a.static_key(), change
 
 
+def test_a_nested_config_json_gets_the_old_value_of_a_leaf_added_since():
+    """A run saved as the tree before `agent.flat_optimizer` existed ran per-leaf Adam: it
+    resumes so (its checkpoint holds per-leaf Adam state), whatever the default is now."""
+    cfg = training.config("smoke", task="square")
+    saved = json.loads(json.dumps(config.to_json(cfg)))
+    del saved["agent"]["flat_optimizer"]
+    assert config.defaults()["agent.flat_optimizer"] is True
+    assert config.from_json(saved).agent.flat_optimizer is False
+    assert config.from_json(saved).replace(flat_optimizer=True) == cfg
+    saved["agent"]["flat_optimizer"] = True        # a saved value always wins
+    assert config.from_json(saved) == cfg
+
+
 def test_an_old_flat_config_json_loads_with_the_values_it_ran_under(tmp_path, monkeypatch):
     d = tmp_path / "old"
     d.mkdir()

@@ -2,7 +2,7 @@
 # One device call: scripted-policy success on all tasks (compile-bound, run in
 # parallel), then the timing benchmarks one at a time. Usage on the device:
 #   bash tools/gpu_session.sh [sections...]   (default: oracle learner train)
-# sections: paper paperbg coldstart ckpt cmdbuf mps oracle learner variants convs one queue learnerprof quick control seedpick seedprof pair train seeds sweep
+# sections: paper paperbg coldstart ckpt flagsab mps oracle learner variants convs one queue learnerprof quick control seedpick seedprof pair train seeds sweep
 # Wheels, once per checkout: bash tools/device_wheels.sh (then carry [".whl"]).
 # (seedpick before pair or seeds: they run their seeds in the learner mode it found fastest;
 #  without it pair uses --seed_updates=auto, i.e. map on one GPU)
@@ -69,13 +69,13 @@ for s in $sections; do
           -- "${runs[@]}" >> "$bg/gpu_runs.out" 2>&1 < /dev/null &
         [ $first = 1 ] && setsid nohup bash -c "while :; do nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used \
           --format=csv,noheader >> $bg/gpu_util.csv; sleep 10; done" > /dev/null 2>&1 < /dev/null &
-        # PAPER_WITH: sections run in the runs' compile window (GPU idle, about 170 s), e.g. cmdbuf
+        # PAPER_WITH: sections run in the runs' compile window (GPU idle, about 170 s), e.g. coldstart
         [ $first = 1 ] && [ -n "${PAPER_WITH:-}" ] && BENCH_OUT="$bg/bench" bash tools/gpu_session.sh $PAPER_WITH 2>&1 | tee "$bg/bench/paper_with.txt"
         [ -n "$(ls "$bg/bench")" ] && tar -czf "$out/paper_bench.tar.gz" -C "$bg" bench
       fi
       if [ "${PAPER_STOP:-0}" = 1 ]; then
         # to PAPER_PACK_AT s, or until every run has ended; then PAPER_AFTER="sections" in the time left
-        # (killed at PAPER_PACK_AT; their files: OUT/paper_after.tar.gz), e.g. cmdbuf on the GPU the runs freed
+        # (killed at PAPER_PACK_AT; their files: OUT/paper_after.tar.gz), e.g. flagsab on the GPU the runs freed
         while [ $SECONDS -lt ${PAPER_PACK_AT:-400} ] && pgrep -f "tools/gpu_runs.py" > /dev/null; do sleep 5; done
         if [ -n "${PAPER_AFTER:-}" ] && ! pgrep -f "tools/gpu_runs.py" > /dev/null && [ $(( ${PAPER_PACK_AT:-400} - SECONDS )) -gt 60 ]; then
           echo "== paperbg call $call: runs ended; $PAPER_AFTER until ${PAPER_PACK_AT:-400} s ($(date +%T))"; mkdir -p "$bg/after"
@@ -93,15 +93,17 @@ for s in $sections; do
         echo "== paperbg call $call: packing ($(date +%T)); runs going: $(pgrep -fc 'experiments.run' || true)"; python tools/gpu_runs.py --snapshot "$bg/runs" "$out" "paper_$call"
       fi
       cp "$bg/gpu_util.csv" "$bg/gpu_runs.out" "$bg/env_info.txt" "$out/" 2>/dev/null; tail -3 "$bg/gpu_util.csv" ;;
-    cmdbuf)  # issue 24: S2P update (128 per scan, the loop's count) under XLA's command-buffer settings
-      # (CMDBUF_WITH_OFF=0 skips the third, command buffers off), each with per-leaf and flat Adam
-      i=0; for f in "" "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
-               $([ "${CMDBUF_WITH_OFF:-1}" = 1 ] && echo "--xla_gpu_enable_command_buffer="); do
+    flagsab)  # issue 24: S2P update (128 per scan, the loop's count) under each of FLAGS_AB="XLA_FLAGS;..." (an empty
+      # item, e.g. a leading ';': none; default: none, then --xla_gpu_autotune_level=0, the cold-start saving whose update cost is unknown),
+      # each with per-leaf and flat Adam. The command-buffer A/B (docs/benchmarks.md) was FLAGS_AB=";--xla_gpu_enable_
+      # command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL;--xla_gpu_enable_command_buffer="
+      i=0; IFS=';' read -r -a ab_flags <<< "${FLAGS_AB-;--xla_gpu_autotune_level=0}"
+      for f in "${ab_flags[@]}"; do
         i=$((i + 1)); echo "== learner, XLA_FLAGS='$f' ($(date +%T))"
         env ${f:+XLA_FLAGS="$f"} XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 150 python -m experiments.bench learner \
-          --agents s2p --updates 128 --no_flops --flat_optimizer=false,true --json "${BENCH_OUT:-$out}/cmdbuf_$i.json" \
-          2>&1 | grep -v warp | tee "${BENCH_OUT:-$out}/cmdbuf_$i.txt" | tail -4
-      done; echo "== cmdbuf done ($(date +%T))" ;;
+          --agents s2p --updates 128 --no_flops --flat_optimizer=false,true --json "${BENCH_OUT:-$out}/flagsab_$i.json" \
+          2>&1 | grep -v warp | tee "${BENCH_OUT:-$out}/flagsab_$i.txt" | tail -4
+      done; echo "== flagsab done ($(date +%T))" ;;
     coldstart)  # issue 24: the paper's S2P run on x_shape with an empty compilation cache (its log: per-program
       # trace / compile s on this device), stopped after its first chunk, or COLDSTART_UNTIL=eval: killed once its
       # frame-0 eval is written (metrics.jsonl wall_seconds: the cold start to that eval); COLDSTART_WITH sections

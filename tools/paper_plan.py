@@ -6,7 +6,7 @@ A run's replay (2.0 GB) cannot leave the device machine, so a run must finish wi
 lease it starts in: the plan keeps the first N runs of gpu_session.sh's grid (seed outermost,
 then task, then S2P before DrQ-v2) that fit the budget, started one seed's runs at a time
 (the next seed's load their programs from the compilation cache), with the cold-start A/B
-in their compile window and the command-buffer / flat-Adam bench (`cmdbuf`) in the last
+in their compile window and the learner's XLA-flag / flat-Adam bench (`flagsab`) in the last
 call once they have ended; or, with too little for one run, the
 cold-start A/B (with the checkpoint bench where it fits), or, with too little for the A/B, the
 checkpoint bench alone. The costs are measured figures (docs/benchmarks.md, docs/learning.md):
@@ -14,8 +14,9 @@ checkpoint bench alone. The costs are measured figures (docs/benchmarks.md, docs
 - runs sharing one GPU: 269-275 s of compiles (four runs beside the cold-start A/B's three, H100,
   bbd09b0), then at least 205 env frames/s in all (an H100's S2P run alone: 61,440 frames in
   300 s of chunks; six runs sharing an H200 made 234, four sharing an H100 233);
-- a failed start costs about 90 s of the budget; one that succeeds took 167 s of the first
-  call's held time beyond its command (2026-12-23); the calls' turnover and packing about 40 s;
+- a failed start costs about 90 s of the budget; one that succeeds took 167 s (H100, 2026-12-23)
+  and 262 s (H200, 2026-12-24) of the first call's held time beyond its command; the calls'
+  turnover and packing about 40 s;
 - under about 300 s left a request is refused as too little (though `status` may still say
   `can_start_another: true`) and costs 90 s.
 """
@@ -27,7 +28,7 @@ import math
 import os
 import subprocess
 
-START_S = 170                 # a machine start that succeeds, out of the budget (167 s, 2026-12-23)
+START_S = 265                 # a machine start that succeeds, out of the budget (167 s H100 2026-12-23, 262 s H200 2026-12-24)
 FAILED_START_S = 90           # one that fails
 MARGIN_S = 40                 # the calls' transfers, packing and warm-window gaps
 ALONE_S = 458                 # one cold S2P run alone, H100
@@ -38,7 +39,7 @@ COLDSTART_S = 230             # the cold-start A/B alone (each variant killed at
 CKPT_S = 100                  # gpu_session.sh ckpt (bench checkpoint at the paper run's replay size, 2 saves a mode)
 CALL_S = 600                  # one device command's limit
 REFUSED_UNDER_S = 300         # answered "too little ... to start another" at 254 s and 299 s (twice) left, 90 s each
-AFTER = "cmdbuf"              # the last call's sections once the runs have ended (gpu_session.sh PAPER_AFTER)
+AFTER = "flagsab"             # the last call's sections once the runs have ended (gpu_session.sh PAPER_AFTER)
 BASELINE = "26440e8"           # the cold-start A/B's baseline (before e349999), carried as the tree .t<commit>
 COLDSTART_VARIANTS = f".t{BASELINE}|;.|;.|--xla_gpu_autotune_level=0"
 WITH_AB = [".whl", f".t{BASELINE}"]   # what a call with the cold-start A/B carries
