@@ -94,14 +94,14 @@ for s in $sections; do
       fi
       cp "$bg/gpu_util.csv" "$bg/gpu_runs.out" "$bg/env_info.txt" "$out/" 2>/dev/null; tail -3 "$bg/gpu_util.csv" ;;
     flagsab)  # issue 24: S2P update (128 per scan, the loop's count) under each of FLAGS_AB="XLA_FLAGS;..." (an empty
-      # item, e.g. a leading ';': none; default: none, then --xla_gpu_autotune_level=0, the cold-start saving whose update cost is unknown),
-      # each with per-leaf and flat Adam. The command-buffer A/B (docs/benchmarks.md) was FLAGS_AB=";--xla_gpu_enable_
-      # command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL;--xla_gpu_enable_command_buffer="
+      # item, e.g. a leading ';': none; default: none, then --xla_gpu_autotune_level=0, the cold-start saving whose update cost is
+      # unknown); FLAGSAB_ADAM=false,true times per-leaf and flat Adam under each (the command-buffer A/B in docs/benchmarks.md:
+      # FLAGS_AB=";--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL;--xla_gpu_enable_command_buffer=")
       i=0; IFS=';' read -r -a ab_flags <<< "${FLAGS_AB-;--xla_gpu_autotune_level=0}"
       for f in "${ab_flags[@]}"; do
         i=$((i + 1)); echo "== learner, XLA_FLAGS='$f' ($(date +%T))"
         env ${f:+XLA_FLAGS="$f"} XLA_PYTHON_CLIENT_PREALLOCATE=false timeout 150 python -m experiments.bench learner \
-          --agents s2p --updates 128 --no_flops --flat_optimizer=false,true --json "${BENCH_OUT:-$out}/flagsab_$i.json" \
+          --agents s2p --updates 128 --no_flops ${FLAGSAB_ADAM:+--flat_optimizer=$FLAGSAB_ADAM} --json "${BENCH_OUT:-$out}/flagsab_$i.json" \
           2>&1 | grep -v warp | tee "${BENCH_OUT:-$out}/flagsab_$i.txt" | tail -4
       done; echo "== flagsab done ($(date +%T))" ;;
     coldstart)  # issue 24: the paper's S2P run on x_shape with an empty compilation cache (its log: per-program

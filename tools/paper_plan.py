@@ -6,7 +6,7 @@ A run's replay (2.0 GB) cannot leave the device machine, so a run must finish wi
 lease it starts in: the plan keeps the first N runs of gpu_session.sh's grid (seed outermost,
 then task, then S2P before DrQ-v2) that fit the budget, started one seed's runs at a time
 (the next seed's load their programs from the compilation cache), with the cold-start A/B
-in their compile window and the learner's XLA-flag / flat-Adam bench (`flagsab`) in the last
+of XLA flags (`FLAG_AB`) in their compile window and the learner's XLA-flag / flat-Adam bench (`flagsab`) in the last
 call once they have ended; or, with too little for one run, the
 cold-start A/B (with the checkpoint bench where it fits), or, with too little for the A/B, the
 checkpoint bench alone. The costs are measured figures (docs/benchmarks.md, docs/learning.md):
@@ -40,9 +40,13 @@ CKPT_S = 100                  # gpu_session.sh ckpt (bench checkpoint at the pap
 CALL_S = 600                  # one device command's limit
 REFUSED_UNDER_S = 300         # answered "too little ... to start another" at 254 s and 299 s (twice) left, 90 s each
 AFTER = "flagsab"             # the last call's sections once the runs have ended (gpu_session.sh PAPER_AFTER)
-BASELINE = "26440e8"           # the cold-start A/B's baseline (before e349999), carried as the tree .t<commit>
-COLDSTART_VARIANTS = f".t{BASELINE}|;.|;.|--xla_gpu_autotune_level=0"
-WITH_AB = [".whl", f".t{BASELINE}"]   # what a call with the cold-start A/B carries
+BASELINE = None                # a commit whose tree the cold-start A/B also runs (carried as .t<commit>), or None
+# XLA flags the A/Bs time against none: the cold start in the runs' compile window, then the S2P
+# update (`flagsab`) once they end (autotune_level=0 saved 12 s of cold start, 2026-12-24; its update cost is unknown)
+FLAG_AB = ("--xla_gpu_experimental_enable_fusion_autotuner=false", "--xla_gpu_enable_triton_gemm=false")
+COLDSTART_VARIANTS = ";".join(([f".t{BASELINE}|"] if BASELINE else []) + [".|"] + [f".|{f}" for f in FLAG_AB])
+FLAGS_AB = ";".join(("", "--xla_gpu_autotune_level=0") + FLAG_AB)
+WITH_AB = [".whl"] + ([f".t{BASELINE}"] if BASELINE else [])   # what a call with the cold-start A/B carries
 
 
 def grid(seeds: list[str], tasks: list[str], methods=("s2p_drqv2", "drqv2")) -> list[tuple[str, str, str]]:
@@ -82,7 +86,7 @@ def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str) -> di
     env = (f'COMMIT={commit} PAPER_TASKS="{" ".join(tasks)}" PAPER_SEEDS="{" ".join(seeds)}"'
            + (f" PAPER_MAX={n}" if n < len(g) else "") + wave
            + f' PAPER_WITH="coldstart" COLDSTART_UNTIL=eval COLDSTART_VARIANTS="{COLDSTART_VARIANTS}"'
-           + f' PAPER_AFTER="{AFTER}"')
+           + f' PAPER_AFTER="{AFTER}" FLAGS_AB="{FLAGS_AB}"')
     pack_at = int(min(CALL_S - 30, budget_s - START_S - MARGIN_S))   # the first call packs by then
     return {"runs": g[:n], "calls": calls, "carry": WITH_AB,
             "command": f"{env} PAPER_PACK_AT={pack_at} bash tools/gpu_session.sh paperbg"}
@@ -107,7 +111,7 @@ def main(argv=None) -> dict:
               f"({START_S + COLDSTART_S + MARGIN_S} s){refused}")
         return out
     names = ", ".join(f"{t} {m} s{s}" for s, t, m in out["runs"])
-    bench_only = f".t{BASELINE}" not in out["carry"]                # no A/B: its baseline tree stays behind
+    bench_only = out["command"] == "bash tools/gpu_session.sh ckpt"
     if names:
         what = f"{len(out['runs'])} run(s), {names}; about {out['calls']} call(s)"
     elif bench_only:
@@ -116,7 +120,7 @@ def main(argv=None) -> dict:
         what = "no run fits; the cold-start A/B alone" + (" and the checkpoint bench" if "ckpt" in out["command"] else "")
     print(f"{a.budget_s:.0f} s: {what}")
     print(out["command"])
-    print("carry " + json.dumps(out["carry"]) + ("" if bench_only else (
+    print("carry " + json.dumps(out["carry"]) + ("" if bench_only or not BASELINE else (
         f" (the A/B baseline tree: mkdir .t{BASELINE} && git archive {BASELINE} "
         f"mjx_envs s2p_jax experiments assets pyproject.toml | tar -x -C .t{BASELINE})")))
     if bench_only:
