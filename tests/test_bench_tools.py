@@ -349,6 +349,25 @@ def test_program_ops_are_counted_by_source_file():
     assert counts["mjx:math.py"] + counts["mjx:smooth.py"] + counts["mjx:scan.py"] > total / 2
 
 
+def test_run_chunk_holds_the_env_step_and_reset_once_each():
+    """`bench programs --parts`: run_chunk's parts lowered alone at its shapes. XLA compiles each
+    call site, so run_chunk's MJX ops must be exactly the env step's plus the env reset's (a
+    second copy of either is its compile again); the policy and updates hold none."""
+    from experiments import training
+    from experiments.bench import programs
+    cfg = training.config("smoke", task="square", num_envs=2, logdir="/tmp/unused")
+    b = training.build(cfg)
+    parts = programs.part_lowerings(b, cfg)
+    assert set(parts) == {"env_step", "env_reset", "policy", "updates"}
+
+    def mjx_ops(lower):
+        counts = programs.ops_by_source(lower().as_text(debug_info=True))[1]
+        return sum(n for src, n in counts.items() if src.startswith("mjx:"))
+    chunk = mjx_ops(training.lowerings(b, cfg)["run_chunk"])
+    assert chunk > 0 and chunk == mjx_ops(parts["env_step"]) + mjx_ops(parts["env_reset"])
+    assert mjx_ops(parts["policy"]) == mjx_ops(parts["updates"]) == 0
+
+
 def test_checkpoint_bench_times_both_modes_and_checks_the_last_save(tmp_path, monkeypatch):
     """`experiments.bench checkpoint`: per mode, one blocked time and one donated update per
     save, and the last save restores the state it was given (not the one donated after it)."""

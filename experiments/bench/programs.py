@@ -5,7 +5,9 @@ counts each program's StableHLO ops by the source file that emitted them
 (innermost frame: an MJX stage, the renderer, the learner). XLA compiles every
 call site anew, so a stage that appears twice in a program costs its compile
 twice; these counts show where. `--compile` also times each compile, one after
-the other, with the persistent cache off.
+the other, with the persistent cache off. `--parts` lowers run_chunk's parts alone at the
+run's shapes (one seed): the env step, the env reset, a policy's action, the UTD updates:
+what the whole program's compile costs beyond theirs is the composition.
 """
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ import time
 import jax
 
 from experiments import config, training, validate
+from s2p_jax import train as train_lib
 from experiments.bench import add_config_flags
 
 _LOC = re.compile(r'^#(loc\d*) = loc\((.*)\)$', re.M)
@@ -61,11 +64,40 @@ def ops_by_source(text: str) -> tuple[int, collections.Counter]:
     return sum(counts.values()), counts
 
 
+def part_lowerings(b: training.Built, cfg: config.RunConfig) -> dict:
+    """name -> a function tracing one of run_chunk's parts alone to its jax Lowered, at the
+    run's shapes for one seed (jax.eval_shape of init: nothing runs)."""
+    import jax.numpy as jnp
+    state = jax.eval_shape(b.init, train_lib.seed_keys(cfg.seed, cfg.num_seeds))
+    seed0 = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state.seeds)
+    env, agent, tcfg = b.env_fns, training.agent_module(cfg), b.train_config
+    n, key = tcfg.num_envs, jax.ShapeDtypeStruct((2,), jnp.uint32)
+    frames = jax.ShapeDtypeStruct((), jnp.int32)
+    a_max = max(env.action_dims)
+    parts = {}
+    if env.step_any is not None:
+        step = jax.jit(jax.vmap(env.step_any, in_axes=(0, None, 0)))
+        parts["env_step"] = lambda: step.lower(seed0.env, frames, jax.ShapeDtypeStruct((n, a_max), jnp.float32))
+    if env.reset_takes_frames:
+        reset = jax.jit(jax.vmap(env.auto_reset, in_axes=(0, None)))
+        parts["env_reset"] = lambda: reset.lower(seed0.env, frames)
+    else:
+        reset = jax.jit(jax.vmap(env.auto_reset))
+        parts["env_reset"] = lambda: reset.lower(seed0.env)
+    obs = jax.ShapeDtypeStruct((n, *env.obs_shape), jnp.uint8)
+    act = jax.jit(lambda a, o, k, f: agent.act(a, o, 0, k, f, True))
+    parts["policy"] = lambda: act.lower(seed0.agent, obs, key, frames)
+    upd = jax.jit(lambda a, r, k, f: agent.update_many(a, r, k, f, tcfg.updates_per_iter))
+    parts["updates"] = lambda: upd.lower(seed0.agent, seed0.replay, key, frames)
+    return parts
+
+
 def build_parser():
     p = validate.Parser(prog="python -m experiments.bench programs", description=__doc__)
     add_config_flags(p, task="x_shape")
     p.add_argument("--top", type=int, default=12, help="source files listed per program")
     validate.bool_flag(p, "compile", help="also time each program's XLA compile (serial, no cache)")
+    validate.bool_flag(p, "parts", help="also lower run_chunk's parts alone (env step, env reset, policy, updates)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the counts (and compile s) to FILE [default: none]")
     return p
 
@@ -79,7 +111,11 @@ def main(argv=None):
     if args.compile:
         jax.config.update("jax_enable_compilation_cache", False)
     out = {}
-    for name, lower in training.lowerings(training.build(cfg), cfg).items():
+    b = training.build(cfg)
+    lowerings = dict(training.lowerings(b, cfg))
+    if args.parts:
+        lowerings.update({f"run_chunk part {k}": v for k, v in part_lowerings(b, cfg).items()})
+    for name, lower in lowerings.items():
         lowered = lower()
         total, counts = ops_by_source(lowered.as_text(debug_info=True))
         row = {"ops": total, "by_source": dict(counts.most_common())}
