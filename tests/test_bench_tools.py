@@ -309,7 +309,7 @@ def test_paper_plan_keeps_the_runs_that_fit_the_budget(capsys):
     assert counts == {1800: 4, 1500: 3, 1200: 2, 764: 1, 554: 0}
     full = paper_plan.plan(1800, ["1", "2"], ["x_shape"], "abc")
     assert "PAPER_MAX" not in full["command"] and "COMMIT=abc" in full["command"] and full["calls"] >= 2
-    assert "PAPER_WAVE=2 " in full["command"] and 'PAPER_AFTER="flagsab"' in full["command"]   # seed 2 loads seed 1's programs
+    assert "PAPER_WAVE=2 " in full["command"] and 'PAPER_AFTER="flagsab parts"' in full["command"]   # seed 2 loads seed 1's programs
     one = paper_plan.plan(764, ["1", "2"], ["x_shape"], "abc")
     assert "PAPER_MAX=1" in one["command"] and one["calls"] == 1 and "PAPER_WAVE" not in one["command"]
     assert "PAPER_PACK_AT=459" in one["command"]                                # 764 s less a start and the margin

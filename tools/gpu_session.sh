@@ -2,7 +2,7 @@
 # One device call: scripted-policy success on all tasks (compile-bound, run in
 # parallel), then the timing benchmarks one at a time. Usage on the device:
 #   bash tools/gpu_session.sh [sections...]   (default: oracle learner train)
-# sections: paper paperbg coldstart ckpt flagsab mps oracle learner variants convs one queue learnerprof quick control seedpick seedprof pair train seeds sweep
+# sections: paper paperbg coldstart ckpt flagsab parts mps oracle learner variants convs one queue learnerprof quick control seedpick seedprof pair train seeds sweep
 # Wheels, once per checkout: bash tools/device_wheels.sh (then carry [".whl"]).
 # (seedpick before pair or seeds: they run their seeds in the learner mode it found fastest;
 #  without it pair uses --seed_updates=auto, i.e. map on one GPU)
@@ -104,6 +104,12 @@ for s in $sections; do
           --agents s2p --updates 128 --no_flops ${FLAGSAB_ADAM:+--flat_optimizer=$FLAGSAB_ADAM} --json "${BENCH_OUT:-$out}/flagsab_$i.json" \
           2>&1 | grep -v warp | tee "${BENCH_OUT:-$out}/flagsab_$i.txt" | tail -4
       done; echo "== flagsab done ($(date +%T))" ;;
+    parts)  # issue 24: run_chunk of the paper's S2P x_shape run and its parts (env step, env reset, policy, updates)
+      # compiled alone, one after another, no cache: where the GPU compile goes (docs/benchmarks.md has the CPU split)
+      echo "== parts ($(date +%T))"
+      XLA_PYTHON_CLIENT_PREALLOCATE=false python -m experiments.bench programs --task=x_shape --parts --compile \
+        --programs=run_chunk --top 4 --json "${BENCH_OUT:-$out}/parts.json" 2>&1 | grep -v warp | tee "${BENCH_OUT:-$out}/parts.txt" \
+        | grep "^=="; echo "== parts done ($(date +%T))" ;;
     coldstart)  # issue 24: the paper's S2P run on x_shape with an empty compilation cache (its log: per-program
       # trace / compile s on this device), stopped after its first chunk, or COLDSTART_UNTIL=eval: killed once its
       # frame-0 eval is written (metrics.jsonl wall_seconds: the cold start to that eval); COLDSTART_WITH sections

@@ -6,8 +6,8 @@ A run's replay (2.0 GB) cannot leave the device machine, so a run must finish wi
 lease it starts in: the plan keeps the first N runs of gpu_session.sh's grid (seed outermost,
 then task, then S2P before DrQ-v2) that fit the budget, started one seed's runs at a time
 (the next seed's load their programs from the compilation cache), with the cold-start A/B
-of XLA flags (`FLAG_AB`) in their compile window and the learner's XLA-flag / flat-Adam bench (`flagsab`) in the last
-call once they have ended; or, with too little for one run, the
+of XLA flags (`FLAG_AB`) in their compile window and the learner's XLA-flag bench (`flagsab`) and run_chunk's compile split (`parts`) in the
+last call once they have ended; or, with too little for one run, the
 cold-start A/B (with the checkpoint bench where it fits), or, with too little for the A/B, the
 checkpoint bench alone. The costs are measured figures (docs/benchmarks.md, docs/learning.md):
 - one S2P run alone, cold, on an H100: 458 s (2cac196, 148 s of it to the frame-0 eval);
@@ -39,7 +39,7 @@ COLDSTART_S = 230             # the cold-start A/B alone (each variant killed at
 CKPT_S = 100                  # gpu_session.sh ckpt (bench checkpoint at the paper run's replay size, 2 saves a mode)
 CALL_S = 600                  # one device command's limit
 REFUSED_UNDER_S = 300         # answered "too little ... to start another" at 254 s and 299 s (twice) left, 90 s each
-AFTER = "flagsab"             # the last call's sections once the runs have ended (gpu_session.sh PAPER_AFTER)
+AFTER = "flagsab parts"       # the last call's sections once the runs have ended (gpu_session.sh PAPER_AFTER)
 BASELINE = None                # a commit whose tree the cold-start A/B also runs (carried as .t<commit>), or None
 # XLA flags the A/Bs time against none: the cold start in the runs' compile window, then the S2P
 # update (`flagsab`) once they end (autotune_level=0 saved 12 s of cold start, 2026-12-24; its update cost is unknown)

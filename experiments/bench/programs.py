@@ -92,12 +92,17 @@ def part_lowerings(b: training.Built, cfg: config.RunConfig) -> dict:
     return parts
 
 
+PROGRAMS = ("init", "evaluate", "run_chunk")
+
+
 def build_parser():
     p = validate.Parser(prog="python -m experiments.bench programs", description=__doc__)
     add_config_flags(p, task="x_shape")
     p.add_argument("--top", type=int, default=12, help="source files listed per program")
     validate.bool_flag(p, "compile", help="also time each program's XLA compile (serial, no cache)")
     validate.bool_flag(p, "parts", help="also lower run_chunk's parts alone (env step, env reset, policy, updates)")
+    p.add_argument("--programs", default=",".join(PROGRAMS), metavar="NAMES",
+                   help=f"which of the programs to lower, comma-separated [default: {','.join(PROGRAMS)}]")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the counts (and compile s) to FILE [default: none]")
     return p
 
@@ -106,13 +111,16 @@ def main(argv=None):
     args = build_parser().parse_args(argv)
     if args.top < 1:
         raise validate.UsageError(f"--top {args.top}: use a positive number of files")
+    wanted = [n for n in args.programs.split(",") if n]
+    for n in wanted:
+        validate.choice("programs", n, PROGRAMS)
     cfg = config.make(args.preset, {"task": args.task, "method": args.method, "logdir": "/tmp/unused"})
     training.validate_config(cfg)
     if args.compile:
         jax.config.update("jax_enable_compilation_cache", False)
     out = {}
     b = training.build(cfg)
-    lowerings = dict(training.lowerings(b, cfg))
+    lowerings = {k: v for k, v in training.lowerings(b, cfg).items() if k in wanted}
     if args.parts:
         lowerings.update({f"run_chunk part {k}": v for k, v in part_lowerings(b, cfg).items()})
     for name, lower in lowerings.items():
