@@ -368,6 +368,27 @@ def test_run_chunk_holds_the_env_step_and_reset_once_each():
     assert mjx_ops(parts["policy"]) == mjx_ops(parts["updates"]) == 0
 
 
+def test_eval_frames_picks_each_episode_at_the_same_phase(tmp_path):
+    """tools/eval_frames.py: one row per eval GIF, one column per fraction of that episode (a
+    3-frame and a 5-frame episode both show their first, middle and last frames)."""
+    import sys
+    from experiments.rundir import write_gif
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
+    import eval_frames
+    gifs = []
+    for n in (3, 5):
+        frames = np.zeros((n, 8, 8, 3), np.uint8)
+        frames[:, :, :, 0] = (np.arange(n) * 50)[:, None, None]          # frame i is red 50 i
+        gifs.append(str(tmp_path / f"e{n}.gif"))
+        write_gif(gifs[-1], frames)
+    img = eval_frames.main(gifs + ["--at", "0,0.5,1", "--scale", "1", "--out", str(tmp_path / "g.png")])
+    assert img.shape == (2 * 8 + 4, 3 * 8 + 2 * 4, 3)
+    reds = [[int(img[r * 12 + 4, c * 12 + 4, 0]) for c in range(3)] for r in range(2)]
+    assert reds == [[0, 50, 100], [0, 100, 200]]
+    with pytest.raises(SystemExit):
+        eval_frames.main(gifs + ["--at", "0,1.5", "--out", str(tmp_path / "x.png")])
+
+
 def test_checkpoint_bench_times_both_modes_and_checks_the_last_save(tmp_path, monkeypatch):
     """`experiments.bench checkpoint`: per mode, one blocked time and one donated update per
     save, and the last save restores the state it was given (not the one donated after it)."""
