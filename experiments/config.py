@@ -139,7 +139,7 @@ class AgentGroup:
     augment_at_gather: bool = field(_AGENT.augment_at_gather, "store replay frames edge-padded so the random "
                                     "shift is a crop in the replay gather (same function and draws; faster)")
     flat_optimizer: bool = field(_AGENT.flat_optimizer, "run Adam on each optimiser's parameters raveled into "
-                                 "one vector (optax.flatten): the same arithmetic in fewer GPU kernels; false: per-leaf Adam")
+                                 "one vector (optax.flatten): the same arithmetic in fewer GPU kernels")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -355,7 +355,7 @@ OLD_RUN_VALUES = {
     "camera_mount": "bracket_v1",       # the first bracket
     "clearance_mm": 1.25,               # shapes.DEFAULT_CLEARANCE, unchanged since the first env
     "lr": 1e-4,                         # DrQV2Config.lr, unless config.json's "agent" says otherwise
-    "flat_optimizer": False,            # per-leaf Adam, the only one before the option (default since 2026-12-24)
+    "flat_optimizer": False,            # per-leaf Adam, the only one before the option
 }
 
 

@@ -123,15 +123,17 @@ def test_static_key_leaves_out_seed_schedule_and_paths():
 
 
 def test_a_nested_config_json_gets_the_old_value_of_a_leaf_added_since():
-    """A run saved as the tree before `agent.flat_optimizer` existed ran per-leaf Adam: it
-    resumes so (its checkpoint holds per-leaf Adam state), whatever the default is now."""
+    """A run saved as the tree before a leaf existed ran as OLD_RUN_VALUES says, not as today's
+    default: it resumes so (e.g. its checkpoint holds per-leaf Adam state; its camera was the first)."""
     cfg = training.config("smoke", task="square")
     saved = json.loads(json.dumps(config.to_json(cfg)))
-    del saved["agent"]["flat_optimizer"]
-    assert config.defaults()["agent.flat_optimizer"] is True
-    assert config.from_json(saved).agent.flat_optimizer is False
-    assert config.from_json(saved).replace(flat_optimizer=True) == cfg
-    saved["agent"]["flat_optimizer"] = True        # a saved value always wins
+    del saved["agent"]["flat_optimizer"], saved["env"]["camera_mount"]
+    old = config.from_json(saved)
+    assert cfg.env.camera_mount == "bracket_v2" and old.env.camera_mount == "bracket_v1"
+    assert old.agent.flat_optimizer is False
+    assert old.replace(camera_mount="bracket_v2") == cfg
+    saved["env"]["camera_mount"] = "bracket_v2"     # a saved value always wins
+    saved["agent"]["flat_optimizer"] = False
     assert config.from_json(saved) == cfg
 
 

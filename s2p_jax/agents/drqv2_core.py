@@ -52,7 +52,7 @@ class DrQV2Config:
     conv_dtype: str = "float32"                         # "bfloat16" to measure
     conv_impl: str = "xla"                              # "im2col": fast in lax.scan on CPU
     augment_at_gather: bool = True                      # store frames padded; shift = crop at gather (faster, same function)
-    flat_optimizer: bool = True                         # Adam on one raveled vector per optimiser (`adam`)
+    flat_optimizer: bool = False                        # Adam on one raveled vector per optimiser (`adam`)
 
     @classmethod
     def of(cls, config: "DrQV2Config | None"):
