@@ -120,9 +120,8 @@ def main(argv=None):
         jax.config.update("jax_enable_compilation_cache", False)
     out = {}
     b = training.build(cfg)
-    lowerings = {k: v for k, v in training.lowerings(b, cfg).items() if k in wanted}
-    if args.parts:
-        lowerings.update({f"run_chunk part {k}": v for k, v in part_lowerings(b, cfg).items()})
+    lowerings = {f"run_chunk part {k}": v for k, v in part_lowerings(b, cfg).items()} if args.parts else {}
+    lowerings.update({k: v for k, v in training.lowerings(b, cfg).items() if k in wanted})   # parts first: quick
     for name, lower in lowerings.items():
         lowered = lower()
         total, counts = ops_by_source(lowered.as_text(debug_info=True))
