@@ -6,10 +6,10 @@ A run's replay (2.0 GB) cannot leave the device machine, so a run must finish wi
 lease it starts in: the plan keeps the first N runs of gpu_session.sh's grid (seed outermost,
 then task, then S2P before DrQ-v2) that fit the budget, started one seed's runs at a time
 (the next seed's load their programs from the compilation cache), with the cold-start A/B
-of XLA flags (`FLAG_AB`) in their compile window and the learner's XLA-flag bench (`flagsab`) and run_chunk's compile split (`parts`) in the
-last call once they have ended; or, with too little for one run, the
-cold-start A/B (with the checkpoint bench where it fits), or, with too little for the A/B, the
-checkpoint bench alone. The costs are measured figures (docs/benchmarks.md, docs/learning.md):
+of XLA flags (`FLAG_AB`) in their compile window, and the S2P update under those flags
+(`flagsab`) and run_chunk's compile split (`parts`) in the last call once they have ended;
+or, with too little for one run, the cold-start A/B (with the checkpoint bench where it
+fits), or, with too little for the A/B, the checkpoint bench alone. The costs are measured figures (docs/benchmarks.md, docs/learning.md):
 - one S2P run alone, cold, on an H100: 458 s (2cac196, 148 s of it to the frame-0 eval);
 - runs sharing one GPU: 269-275 s of compiles (four runs beside the cold-start A/B's three, H100,
   bbd09b0), then at least 205 env frames/s in all (an H100's S2P run alone: 61,440 frames in

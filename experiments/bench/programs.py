@@ -20,10 +20,11 @@ import re
 import time
 
 import jax
+import jax.numpy as jnp
 
 from experiments import config, training, validate
-from s2p_jax import train as train_lib
 from experiments.bench import add_config_flags
+from s2p_jax import train as train_lib
 
 _LOC = re.compile(r'^#(loc\d*) = loc\((.*)\)$', re.M)
 _FILE = re.compile(r'"([^"]+\.py)"')
@@ -67,7 +68,6 @@ def ops_by_source(text: str) -> tuple[int, collections.Counter]:
 def part_lowerings(b: training.Built, cfg: config.RunConfig) -> dict:
     """name -> a function tracing one of run_chunk's parts alone to its jax Lowered, at the
     run's shapes for one seed (jax.eval_shape of init: nothing runs)."""
-    import jax.numpy as jnp
     state = jax.eval_shape(b.init, train_lib.seed_keys(cfg.seed, cfg.num_seeds))
     seed0 = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state.seeds)
     env, agent, tcfg = b.env_fns, training.agent_module(cfg), b.train_config
