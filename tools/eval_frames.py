@@ -11,9 +11,13 @@ run's policy does near the hole.
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 from PIL import Image, ImageSequence
+
+sys.path.insert(0, ".")
+from experiments import validate  # noqa: E402
 
 
 def fractions(text: str) -> list[float]:
@@ -43,7 +47,7 @@ def grid(rows: list[list[np.ndarray]], at: list[float], gap: int = 4) -> np.ndar
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python tools/eval_frames.py", description=__doc__.splitlines()[0])
+    p = validate.Parser(prog="python tools/eval_frames.py", description=__doc__.splitlines()[0])
     p.add_argument("gifs", nargs="+", help="eval GIFs, one row each, top to bottom")
     p.add_argument("--at", type=fractions, default=[0.0, 1 / 3, 2 / 3, 1.0],
                    help="fractions of each episode, one column each [default: 0,0.33,0.67,1]")

@@ -67,7 +67,8 @@ def ops_by_source(text: str) -> tuple[int, collections.Counter]:
 
 def part_lowerings(b: training.Built, cfg: config.RunConfig) -> dict:
     """name -> a function tracing one of run_chunk's parts alone to its jax Lowered, at the
-    run's shapes for one seed (jax.eval_shape of init: nothing runs)."""
+    run's shapes for one seed (jax.eval_shape of init: nothing runs). The vmaps are
+    make_train's; `env_step` only for a uniform scheme (step_any; others switch over streams)."""
     state = jax.eval_shape(b.init, train_lib.seed_keys(cfg.seed, cfg.num_seeds))
     seed0 = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), state.seeds)
     env, agent, tcfg = b.env_fns, training.agent_module(cfg), b.train_config
