@@ -248,6 +248,40 @@ def test_gpu_runs_snapshot_packs_runs_still_going_and_finished_ones(tmp_path):
     assert {"going/metrics.jsonl", "going/run.json", "done/run.json", "done/log_tail.txt"} <= names
 
 
+def test_gpu_runs_only_new_starts_the_runs_not_started_before(tmp_path, monkeypatch, capsys):
+    """`--only_new` (a later paperbg call on a held machine): runs whose directory exists are left
+    alone; with none new, nothing is started or written (the earlier launch's record stays)."""
+    import datetime
+    import subprocess
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
+    import gpu_runs
+
+    started = []
+    real_popen = subprocess.Popen
+    def popen(cmd, **kw):   # the runs become `true`; other commands (the device query) run as they are
+        if "experiments.run" in cmd:
+            started.append(cmd)
+            cmd = ["true"]
+        return real_popen(cmd, **kw)
+    monkeypatch.setattr(gpu_runs.subprocess, "Popen", popen)
+    root, out = tmp_path / "runs", tmp_path / "out"
+    out.mkdir()
+    date = datetime.date.today().isoformat()
+    (root / f"{date}_trapezoid_s2p_drqv2_s1x1").mkdir(parents=True)
+    (root / "launch.json").write_text("earlier")
+    specs = ["--task=trapezoid --method=s2p_drqv2 --seed=1", "--task=trapezoid --method=drqv2 --seed=2"]
+    args = ["--out", str(out), "--root", str(root), "--only_new", "--timeout", "20", "--grace", "1"]
+    gpu_runs.main(args + ["--tag", "none", "--", specs[0]])
+    assert started == [] and (root / "launch.json").read_text() == "earlier" and not (out / "none.tar.gz").exists()
+    assert "no new run to start" in capsys.readouterr().out
+    gpu_runs.main(args + ["--tag", "more", "--"] + specs)
+    assert len(started) == 1 and "--method=drqv2" in started[0] and "--resume" not in started[0]
+    launch = json.loads((root / "launch.json").read_text())
+    assert [r["name"] for r in launch["runs"]] == [f"{date}_trapezoid_drqv2_s2x1"] and (out / "more.tar.gz").exists()
+
+
 def test_gpu_runs_next_wave_waits_for_the_compiles_of_the_one_before(tmp_path):
     """`--wave`: a wave starts once each run before it has logged 'compiled in' or ended."""
     import subprocess
@@ -322,6 +356,11 @@ def test_paper_plan_keeps_the_runs_that_fit_the_budget(capsys):
     assert paper_plan.main(["299", "--tasks", "x_shape"])["command"] is None   # below it a request is refused, at a cost
     assert "ask no more" in capsys.readouterr().out
     assert paper_plan.main(["400", "--tasks", "x_shape"])["command"] is None   # not even a start and the bench
+    capsys.readouterr()
+    drq = paper_plan.plan(1800, ["2"], ["trapezoid"], "abc", ("drqv2",))   # one method: the grid and the script's set agree
+    assert [m for _, _, m in drq["runs"]] == ["drqv2"] and 'PAPER_METHODS="drqv2"' in drq["command"]
+    with pytest.raises(SystemExit):
+        paper_plan.main(["1800", "--methods", "sac"])
     capsys.readouterr()
     for b in (1800, 1500, 1200, 764):   # each plan's runs fit the budget they were planned for
         n = len(paper_plan.plan(b, ["1", "2"], ["x_shape", "v_shape"], "abc")["runs"])

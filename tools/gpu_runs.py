@@ -272,6 +272,9 @@ def main(argv=None):
     p.add_argument("--until_frames", type=int, default=None,
                    help="breadth first: stop each run (checkpointed, resumable) at the first chunk that "
                         "reaches this many frames; runs already there are not started [default: the runs' budget]")
+    validate.bool_flag(p, "only_new",
+                       help="start only the runs whose run directory does not exist yet (a later call that adds "
+                            "runs to a held machine's set); with none new, write nothing")
     p.add_argument("--wave", type=int, default=0,
                    help="start the runs in waves of this many: a wave starts once every run of the one "
                         "before has logged 'compiled in' (or ended), so that runs differing only in data, "
@@ -282,6 +285,15 @@ def main(argv=None):
     if a.wave < 0:
         p.error(f"--wave={a.wave}: must be >= 0 (0 starts every run at once)")
     date = datetime.date.today().isoformat()
+    if a.only_new:
+        new = [spec for spec in a.runs if not os.path.isdir(os.path.join(a.root, run_name(shlex.split(spec), date)))]
+        for spec in a.runs:
+            if spec not in new:
+                print(f"== {run_name(shlex.split(spec), date)}: started before, not started again")
+        if not new:
+            print("== no new run to start")
+            return
+        a.runs = new
     cache = compile_cache.cache_dir()
     launch = {"commit": a.commit, "device": _device(), "date": date,
               "code_digest": code_digest(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")),

@@ -57,9 +57,19 @@ for s in $sections; do
       # sections' files: OUT/paper_bench.tar.gz
       bg=/tmp/paper; mkdir -p "$bg"; call=$(( $(cat "$bg/.calls" 2>/dev/null || echo 0) + 1 )); echo $call > "$bg/.calls"
       first=0; [ -e "$bg/gpu_runs.out" ] || first=1
-      # start on the first call; PAPER_RESUME=1 (no runs going) resumes them, e.g. to a larger PAPER_UNTIL
-      if [ $first = 1 ] || { [ "${PAPER_RESUME:-0}" = 1 ] && ! pgrep -f "tools/gpu_runs.py" > /dev/null; }; then
-        paper_runs
+      # start on the first call; PAPER_RESUME=1 (no runs going) resumes them, e.g. to a larger PAPER_UNTIL;
+      # a later call with no runs going starts the runs of its set not started before (e.g. one more run that
+      # fits the time left; packed as paper_final_<call>.tar.gz)
+      going=0; pgrep -f "tools/gpu_runs.py" > /dev/null && going=1
+      if [ $first = 0 ] && [ $going = 0 ] && [ "${PAPER_RESUME:-0}" != 1 ]; then
+        paper_runs; echo paper_final_$call > "$bg/.tag"
+        echo "== paperbg call $call: the runs ended; starting those of the set not started before ($(date +%T))"
+        setsid nohup python tools/gpu_runs.py --out "$bg" --tag paper_final_$call --commit "${COMMIT:-unknown}" \
+          --root "$bg/runs" --only_new --timeout 3000 --grace 120 ${PAPER_UNTIL:+--until_frames "$PAPER_UNTIL"} \
+          --wave "${PAPER_WAVE:-0}" -- "${runs[@]}" >> "$bg/gpu_runs.out" 2>&1 < /dev/null &
+      fi
+      if [ $first = 1 ] || { [ "${PAPER_RESUME:-0}" = 1 ] && [ $going = 0 ]; }; then
+        paper_runs; echo paper_final > "$bg/.tag"
         [ $first = 1 ] && python -c "import jax; jax.print_environment_info()" > "$bg/env_info.txt" 2>&1
         mkdir -p "$bg/bench"
         [ $first = 1 ] && [ -n "${PAPER_FIRST:-}" ] && BENCH_OUT="$bg/bench" bash tools/gpu_session.sh $PAPER_FIRST 2>&1 | tee "$bg/bench/paper_first.txt"
@@ -86,7 +96,8 @@ for s in $sections; do
         echo "== paperbg call $call: SIGTERM to the runs ($(date +%T))"; pkill -TERM -f "experiments.run" || true
         while pgrep -f "tools/gpu_runs.py" > /dev/null && [ $SECONDS -lt ${PAPER_KILL_AT:-560} ]; do sleep 2; done
         pkill -KILL -f "experiments.run" || true; sleep 5
-        [ -e "$bg/paper_final.tar.gz" ] && cp "$bg/paper_final.tar.gz" "$out/" || python tools/gpu_runs.py --snapshot "$bg/runs" "$out" "paper_$call"
+        cp "$bg"/paper_final*.tar.gz "$out/" 2>/dev/null   # every start's final pack; the newest start's, if it has none yet:
+        [ -e "$bg/$(cat "$bg/.tag").tar.gz" ] || python tools/gpu_runs.py --snapshot "$bg/runs" "$out" "paper_$call"
       else
         # to PAPER_PACK_AT s, or until every run has ended (PAPER_UNTIL reached or finished)
         while [ $SECONDS -lt ${PAPER_PACK_AT:-570} ] && pgrep -f "tools/gpu_runs.py" > /dev/null; do sleep 5; done

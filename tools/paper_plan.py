@@ -1,6 +1,6 @@
 """What of issue 23's paper-reward runs fits the device time left, as the first device command.
 
-    python tools/paper_plan.py BUDGET_LEFT_S [--seeds "1 2"] [--tasks x_shape] [--commit HASH (default HEAD)]
+    python tools/paper_plan.py BUDGET_LEFT_S [--seeds "1 2"] [--tasks x_shape] [--methods drqv2] [--commit HASH (default HEAD)]
 
 A run's replay (2.0 GB) cannot leave the device machine, so a run must finish within the
 lease it starts in: the plan keeps the first N runs of gpu_session.sh's grid (seed outermost,
@@ -16,8 +16,8 @@ fits), or, with too little for the A/B, the checkpoint bench alone. The costs ar
   bbd09b0), then at least 205 env frames/s in all (an H100's S2P run alone: 61,440 frames in
   300 s of chunks; six runs sharing an H200 made 234, four sharing an H100 233);
 - a failed start costs about 90 s of the budget; one that succeeds took 167 s (H100, 2026-12-23)
-  and 262 s (H200, 2026-12-24) of the first call's held time beyond its command; the calls'
-  turnover and packing about 40 s;
+  and 262 s (H200, 2026-12-24 00:20) of the first call's held time beyond its command, 130 s of
+  the budget beyond it (H200, 2026-12-24 05:40); the calls' turnover and packing about 40 s;
 - under about 300 s left a request is refused as too little (though `status` may still say
   `can_start_another: true`) and costs 90 s.
 """
@@ -43,12 +43,13 @@ REFUSED_UNDER_S = 300         # answered "too little ... to start another" at 25
 AFTER = "flagsab parts"       # the last call's sections once the runs have ended (gpu_session.sh PAPER_AFTER)
 BASELINE = None                # a commit whose tree the cold-start A/B also runs (carried as .t<commit>), or None
 # XLA flags the A/Bs time against none: the cold start in the runs' compile window, then the S2P
-# update (`flagsab`) once they end (autotune_level=0 saved 12 s of cold start, 2026-12-24; its update cost is unknown)
-# (LLVM module parallelism: XLA's default compiles each program's LLVM module on one thread)
-FLAG_AB = ("--xla_gpu_experimental_enable_fusion_autotuner=false", "--xla_gpu_enable_triton_gemm=false",
-           "--xla_gpu_enable_llvm_module_compilation_parallelism=true")
+# update (`flagsab`) once they end; measured once each (H200, 55ca045, docs/benchmarks.md), so repeated
+# for a same-call noise figure. Not any more: --xla_gpu_autotune_level=0 (its S2P update bench gave no
+# result within flagsab's 150 s), --xla_gpu_enable_llvm_module_compilation_parallelism (jaxlib 0.11.2
+# aborts on it as an unknown flag)
+FLAG_AB = ("--xla_gpu_experimental_enable_fusion_autotuner=false", "--xla_gpu_enable_triton_gemm=false")
 COLDSTART_VARIANTS = ";".join(([f".t{BASELINE}|"] if BASELINE else []) + [".|"] + [f".|{f}" for f in FLAG_AB])
-FLAGS_AB = ";".join(("", "--xla_gpu_autotune_level=0") + FLAG_AB)
+FLAGS_AB = ";".join(("",) + FLAG_AB)
 WITH_AB = [".whl"] + ([f".t{BASELINE}"] if BASELINE else [])   # what a call with the cold-start A/B carries
 
 
@@ -70,8 +71,9 @@ def fits(budget_s: float, total: int) -> int:
     return max([n for n in range(total + 1) if runs_cost_s(n) <= budget_s], default=0)
 
 
-def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str) -> dict:
-    g = grid(seeds, tasks)
+def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str,
+         methods=("s2p_drqv2", "drqv2")) -> dict:
+    g = grid(seeds, tasks, methods)
     n = fits(budget_s, len(g))
     if n == 0:
         ok = budget_s >= START_S + COLDSTART_S + MARGIN_S
@@ -84,13 +86,14 @@ def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str) -> di
             if ok else None}
     lease = runs_cost_s(n) - START_S                        # seconds of commands on the machine
     calls = max(1, math.ceil(lease / CALL_S))
-    per_seed = len(grid(seeds[:1], tasks))                   # a seed's runs: its programs, once compiled,
+    per_seed = len(grid(seeds[:1], tasks, methods))          # a seed's runs: its programs, once compiled,
     wave = f" PAPER_WAVE={per_seed}" if n > per_seed else ""   # load from the cache for the next seed's
     # one run: alone on the GPU (its run.json is then issue 24's cold 60K figure), one call that
     # stops it, packs it and runs AFTER in what is left; several: the cold-start A/B in their compile window
     beside = (f' PAPER_WITH="coldstart" COLDSTART_UNTIL=eval COLDSTART_VARIANTS="{COLDSTART_VARIANTS}"'
               if n > 1 else " PAPER_STOP=1")
     env = (f'COMMIT={commit} PAPER_TASKS="{" ".join(tasks)}" PAPER_SEEDS="{" ".join(seeds)}"'
+           + (f' PAPER_METHODS="{" ".join(methods)}"' if tuple(methods) != ("s2p_drqv2", "drqv2") else "")
            + (f" PAPER_MAX={n}" if n < len(g) else "") + wave + beside
            + f' PAPER_AFTER="{AFTER}" FLAGS_AB="{FLAGS_AB}"')
     pack_at = int(min(CALL_S - 30, budget_s - START_S - MARGIN_S))   # the first call packs by then
@@ -103,13 +106,17 @@ def main(argv=None) -> dict:
     p.add_argument("budget_s", type=float, help="status's budget_left_s")
     p.add_argument("--seeds", default="1 2")
     p.add_argument("--tasks", default="x_shape v_shape trapezoid")
+    p.add_argument("--methods", default="s2p_drqv2 drqv2", help="a subset, in this order (gpu_session.sh PAPER_METHODS)")
     p.add_argument("--commit", help="default: this checkout's HEAD (the device copy has no .git)")
     a = p.parse_args(argv)
     if a.commit is None:
         here = os.path.dirname(os.path.abspath(__file__))
         git = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
         a.commit = git.stdout.strip() or "unknown"
-    out = plan(a.budget_s, a.seeds.split(), a.tasks.split(), a.commit)
+    methods = a.methods.split()
+    if not methods or any(m not in ("s2p_drqv2", "drqv2") for m in methods):
+        p.error(f"--methods={a.methods!r}: each must be one of s2p_drqv2, drqv2")
+    out = plan(a.budget_s, a.seeds.split(), a.tasks.split(), a.commit, methods)
     if out["command"] is None:
         refused = (f"; under about {REFUSED_UNDER_S} s a request is refused as 'too little device-machine "
                    f"time' and still costs a failed start's {FAILED_START_S} s: ask no more") if a.budget_s < REFUSED_UNDER_S else ""
