@@ -43,8 +43,9 @@ for s in $sections; do
       python tools/gpu_runs.py --out "$out" --tag "paper_${PAPER_CALL:-1}" --commit "${COMMIT:-unknown}" \
         --root "$PWD/runs/device" --resume --until_frames "${PAPER_UNTIL:-30000}" \
         --timeout $((${PAPER_END:-540} - SECONDS)) --grace 30 -- "${runs[@]}" ;;
-    paperbg)  # issue 23 on one held machine: PAPER_TASKS x PAPER_SEEDS x both methods, started once in a new
-      # process session so that they run on across calls (call again within the machine's 30 s warm window);
+    paperbg)  # issue 23 on one held machine: PAPER_TASKS x PAPER_SEEDS x PAPER_METHODS, started in a new process
+      # session so that they run on across calls (call again within the machine's 30 s warm window); a call
+      # that finds them ended starts the runs of its own set that no call has started (gpu_runs.py --only_new);
       # each call sleeps to PAPER_PACK_AT s, then packs what the runs have written (OUT/paper_<call>.tar.gz);
       # PAPER_STOP=1 sends SIGTERM (each run checkpoints after its chunk) and packs their final state
       # (the last call: PAPER_PACK_AT a little under the budget_left_s that the previous reply's lease gave)
