@@ -6,9 +6,11 @@ A run's replay (2.0 GB) cannot leave the device machine, so a run must finish wi
 lease it starts in: the plan keeps the first N runs of gpu_session.sh's grid (seed outermost,
 then task, then S2P before DrQ-v2) that fit the budget, started one seed's runs at a time
 (the next seed's load their programs from the compilation cache), with the cold-start A/B
-of XLA flags (`FLAG_AB`) in their compile window (a lone run has the GPU to itself: its
-run.json is issue 24's cold-run figure), and the S2P update under those flags
-(`flagsab`) and run_chunk's compile split (`parts`) in the last call once they have ended;
+of XLA flags (`FLAG_AB`) in their compile window (a lone run has the GPU to itself: a lone
+S2P run's run.json is issue 24's cold-run figure; where one planned run leaves time for it, a
+second command starts such a run, seed 3 with its own empty cache, once the first has ended),
+and the S2P update under those flags (`flagsab`) and run_chunk's compile split (`parts`) in
+the last call once they have ended;
 or, with too little for one run, the cold-start A/B (with the checkpoint bench where it
 fits), or, with too little for the A/B, the checkpoint bench alone. The costs are measured figures (docs/benchmarks.md, docs/learning.md):
 - one S2P run alone, cold, on an H100: 458 s (2cac196, 148 s of it to the frame-0 eval);
@@ -50,6 +52,8 @@ BASELINE = None                # a commit whose tree the cold-start A/B also run
 FLAG_AB = ("--xla_gpu_experimental_enable_fusion_autotuner=false", "--xla_gpu_enable_triton_gemm=false")
 COLDSTART_VARIANTS = ";".join(([f".t{BASELINE}|"] if BASELINE else []) + [".|"] + [f".|{f}" for f in FLAG_AB])
 FLAGS_AB = ";".join(("",) + FLAG_AB)
+COLD_TASK, COLD_SEED = "trapezoid", "3"   # issue 24's lone cold S2P run (the 458 s figure is trapezoid's, 2cac196);
+                                            # seed 3: not one of issue 23's seeds 0-2, whose table it must not join
 WITH_AB = [".whl"] + ([f".t{BASELINE}"] if BASELINE else [])   # what a call with the cold-start A/B carries
 
 
@@ -97,8 +101,18 @@ def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str,
            + (f" PAPER_MAX={n}" if n < len(g) else "") + wave + beside
            + f' PAPER_AFTER="{AFTER}" FLAGS_AB="{FLAGS_AB}"')
     pack_at = int(min(CALL_S - 30, budget_s - START_S - MARGIN_S))   # the first call packs by then
-    return {"runs": g[:n], "calls": calls, "carry": WITH_AB if n > 1 else [".whl"],
-            "command": f"{env} PAPER_PACK_AT={pack_at} bash tools/gpu_session.sh paperbg"}
+    out = {"runs": g[:n], "calls": calls, "carry": WITH_AB if n > 1 else [".whl"],
+           "command": f"{env} PAPER_PACK_AT={pack_at} bash tools/gpu_session.sh paperbg"}
+    left = budget_s - runs_cost_s(n)
+    if n == 1 and left >= ALONE_S + MARGIN_S:
+        # then issue 24's cold-run figure on the same machine: one S2P run alone with an empty cache
+        # of its own, started by a later paperbg call once the planned run has ended (--only_new);
+        # the planned run's call leaves PAPER_AFTER to it
+        out["command"] = out["command"].replace(f' PAPER_AFTER="{AFTER}"', ' PAPER_AFTER=""')
+        out["cold_run"] = (f'COMMIT={commit} S2P_JAX_CACHE=/tmp/cold_cache PAPER_TASKS="{COLD_TASK}" PAPER_SEEDS="{COLD_SEED}" '
+                           f'PAPER_METHODS="s2p_drqv2" PAPER_STOP=1 PAPER_AFTER="{AFTER}" FLAGS_AB="{FLAGS_AB}" '
+                           f"PAPER_PACK_AT={int(min(CALL_S - 30, left - MARGIN_S))} bash tools/gpu_session.sh paperbg")
+    return out
 
 
 def main(argv=None) -> dict:
@@ -138,6 +152,9 @@ def main(argv=None) -> dict:
         f"mjx_envs s2p_jax experiments assets pyproject.toml | tar -x -C .t{BASELINE})")))
     if bench_only:
         return out
+    if out.get("cold_run"):
+        print("then, in the next call once that run has ended (within 30 s of the reply), issue 24's lone cold "
+              "S2P run (its own empty compilation cache):\n" + out["cold_run"])
     if out["calls"] > 1:
         print("then the same command again within 30 s of each reply; the last call adds PAPER_STOP=1 "
               "and PAPER_PACK_AT a little under the budget_left_s its reply's lease gives (once the runs "
