@@ -63,11 +63,14 @@ for s in $sections; do
       # fits the time left; packed as paper_final_<call>.tar.gz)
       going=0; pgrep -f "tools/gpu_runs.py" > /dev/null && going=1
       if [ $first = 0 ] && [ $going = 0 ] && [ "${PAPER_RESUME:-0}" != 1 ]; then
-        paper_runs; echo paper_final_$call > "$bg/.tag"
+        paper_runs; prev_tag=$(cat "$bg/.tag" 2>/dev/null || echo paper_final); echo paper_final_$call > "$bg/.tag"
         echo "== paperbg call $call: the runs ended; starting those of the set not started before ($(date +%T))"
+        n0=$(wc -l < "$bg/gpu_runs.out")
         setsid nohup python tools/gpu_runs.py --out "$bg" --tag paper_final_$call --commit "${COMMIT:-unknown}" \
           --root "$bg/runs" --only_new --timeout 3000 --grace 120 ${PAPER_UNTIL:+--until_frames "$PAPER_UNTIL"} \
           --wave "${PAPER_WAVE:-0}" -- "${runs[@]}" >> "$bg/gpu_runs.out" 2>&1 < /dev/null &
+        sleep 5; tail -n +$((n0 + 1)) "$bg/gpu_runs.out" | grep '^== '   # which of the set were started before
+        tail -n +$((n0 + 1)) "$bg/gpu_runs.out" | grep -q '^== no new run' && echo "$prev_tag" > "$bg/.tag"   # none: nothing new to pack
       fi
       if [ $first = 1 ] || { [ "${PAPER_RESUME:-0}" = 1 ] && [ $going = 0 ]; }; then
         paper_runs; echo paper_final > "$bg/.tag"
