@@ -360,7 +360,9 @@ def test_paper_plan_keeps_the_runs_that_fit_the_budget(capsys):
     drq = paper_plan.plan(1800, ["2"], ["trapezoid"], "abc", ("drqv2",))   # one method: the grid and the script's set agree
     assert [m for _, _, m in drq["runs"]] == ["drqv2"] and 'PAPER_METHODS="drqv2"' in drq["command"]
     cold = drq["cold_run"]                  # time left after one run: issue 24's lone cold S2P run next
-    assert 'PAPER_AFTER=""' in drq["command"] and 'PAPER_AFTER="flagsab parts"' in cold
+    assert 'PAPER_AFTER=""' in drq["command"] and 'PAPER_AFTER="flagsab"' in cold
+    assert drq["then"].endswith("bash tools/gpu_session.sh seeds")        # and the seed ratio after it
+    assert "then" not in paper_plan.plan(1300, ["2"], ["trapezoid"], "abc", ("drqv2",))   # no time for that
     assert "S2P_JAX_CACHE=/tmp/cold_cache" in cold and 'PAPER_METHODS="s2p_drqv2"' in cold and "PAPER_STOP=1" in cold
     assert "cold_run" not in one and 'PAPER_AFTER="flagsab parts"' in one["command"]   # 764 s: no time for it
     with pytest.raises(SystemExit):

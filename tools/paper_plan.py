@@ -8,7 +8,8 @@ then task, then S2P before DrQ-v2) that fit the budget, started one seed's runs 
 (the next seed's load their programs from the compilation cache), with the cold-start A/B
 of XLA flags (`FLAG_AB`) in their compile window (a lone run has the GPU to itself: a lone
 S2P run's run.json is issue 24's cold-run figure; where one planned run leaves time for it, a
-second command starts such a run, seed 3 with its own empty cache, once the first has ended),
+second command starts such a run, seed 3 with its own empty cache, once the first has ended,
+and a third measures the 5-seed to 1-seed loop ratio where time is left),
 and the S2P update under those flags (`flagsab`) and run_chunk's compile split (`parts`) in
 the last call once they have ended;
 or, with too little for one run, the cold-start A/B (with the checkpoint bench where it
@@ -40,6 +41,7 @@ FRAMES_PER_RUN = 61_440       # 24 chunks of 2,560 frames
 SHARED_FPS = 205              # env frames/s of runs sharing one GPU, at least
 COLDSTART_S = 230             # the cold-start A/B alone (each variant killed at its frame-0 eval)
 CKPT_S = 100                  # gpu_session.sh ckpt (bench checkpoint at the paper run's replay size, 2 saves a mode)
+SEEDS_S = 330                 # gpu_session.sh seeds: the loop at 1 and 5 seeds (2cac196, H100: init ~25 s and first chunk ~95 s each)
 CALL_S = 600                  # one device command's limit
 REFUSED_UNDER_S = 300         # answered "too little ... to start another" at 254 s and 299 s (twice) left, 90 s each
 AFTER = "flagsab parts"       # the last call's sections once the runs have ended (gpu_session.sh PAPER_AFTER)
@@ -110,8 +112,10 @@ def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str,
         # the planned run's call leaves PAPER_AFTER to it
         out["command"] = out["command"].replace(f' PAPER_AFTER="{AFTER}"', ' PAPER_AFTER=""')
         out["cold_run"] = (f'COMMIT={commit} S2P_JAX_CACHE=/tmp/cold_cache PAPER_TASKS="{COLD_TASK}" PAPER_SEEDS="{COLD_SEED}" '
-                           f'PAPER_METHODS="s2p_drqv2" PAPER_STOP=1 PAPER_AFTER="{AFTER}" FLAGS_AB="{FLAGS_AB}" '
+                           f'PAPER_METHODS="s2p_drqv2" PAPER_STOP=1 PAPER_AFTER="flagsab" FLAGS_AB="{FLAGS_AB}" '
                            f"PAPER_PACK_AT={int(min(CALL_S - 30, left - MARGIN_S))} bash tools/gpu_session.sh paperbg")
+        if left - ALONE_S - MARGIN_S >= SEEDS_S + MARGIN_S:   # issue 24's 5-seed / 1-seed loop ratio, measured again
+            out["then"] = f"SEEDS_END={SEEDS_S} bash tools/gpu_session.sh seeds"
     return out
 
 
@@ -155,6 +159,8 @@ def main(argv=None) -> dict:
     if out.get("cold_run"):
         print("then, in the next call once that run has ended (within 30 s of the reply), issue 24's lone cold "
               "S2P run (its own empty compilation cache):\n" + out["cold_run"])
+        if out.get("then"):
+            print("then, in the call after it: " + out["then"])
     if out["calls"] > 1:
         print("then the same command again within 30 s of each reply; the last call adds PAPER_STOP=1 "
               "and PAPER_PACK_AT a little under the budget_left_s its reply's lease gives (once the runs "
