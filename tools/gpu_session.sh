@@ -62,13 +62,16 @@ for s in $sections; do
       # a later call with no runs going starts the runs of its set not started before (e.g. one more run that
       # fits the time left; packed as paper_final_<call>.tar.gz)
       going=0; pgrep -f "tools/gpu_runs.py" > /dev/null && going=1
+      start_bg() {  # start_bg TAG MODE: $runs detached (they outlive this call), packed as $bg/TAG.tar.gz when all end
+        setsid nohup python tools/gpu_runs.py --out "$bg" --tag "$1" --commit "${COMMIT:-unknown}" --root "$bg/runs" "$2" \
+          --timeout 3000 --grace 120 ${PAPER_UNTIL:+--until_frames "$PAPER_UNTIL"} --wave "${PAPER_WAVE:-0}" \
+          -- "${runs[@]}" >> "$bg/gpu_runs.out" 2>&1 < /dev/null &
+      }
       if [ $first = 0 ] && [ $going = 0 ] && [ "${PAPER_RESUME:-0}" != 1 ]; then
         paper_runs; prev_tag=$(cat "$bg/.tag" 2>/dev/null || echo paper_final); echo paper_final_$call > "$bg/.tag"
         echo "== paperbg call $call: the runs ended; starting those of the set not started before ($(date +%T))"
         n0=$(wc -l < "$bg/gpu_runs.out")
-        setsid nohup python tools/gpu_runs.py --out "$bg" --tag paper_final_$call --commit "${COMMIT:-unknown}" \
-          --root "$bg/runs" --only_new --timeout 3000 --grace 120 ${PAPER_UNTIL:+--until_frames "$PAPER_UNTIL"} \
-          --wave "${PAPER_WAVE:-0}" -- "${runs[@]}" >> "$bg/gpu_runs.out" 2>&1 < /dev/null &
+        start_bg paper_final_$call --only_new
         sleep 5; tail -n +$((n0 + 1)) "$bg/gpu_runs.out" | grep '^== '   # which of the set were started before
         tail -n +$((n0 + 1)) "$bg/gpu_runs.out" | grep -q '^== no new run' && echo "$prev_tag" > "$bg/.tag"   # none: nothing new to pack
       fi
@@ -78,9 +81,7 @@ for s in $sections; do
         mkdir -p "$bg/bench"
         [ $first = 1 ] && [ -n "${PAPER_FIRST:-}" ] && BENCH_OUT="$bg/bench" bash tools/gpu_session.sh $PAPER_FIRST 2>&1 | tee "$bg/bench/paper_first.txt"
         echo "== paperbg: starting ${#runs[@]} runs ($(date +%T))"
-        setsid nohup python tools/gpu_runs.py --out "$bg" --tag paper_final --commit "${COMMIT:-unknown}" \
-          --root "$bg/runs" --resume --timeout 3000 --grace 120 ${PAPER_UNTIL:+--until_frames "$PAPER_UNTIL"} --wave "${PAPER_WAVE:-0}" \
-          -- "${runs[@]}" >> "$bg/gpu_runs.out" 2>&1 < /dev/null &
+        start_bg paper_final --resume
         [ $first = 1 ] && setsid nohup bash -c "while :; do nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used \
           --format=csv,noheader >> $bg/gpu_util.csv; sleep 10; done" > /dev/null 2>&1 < /dev/null &
         # PAPER_WITH: sections run in the runs' compile window (GPU idle, about 170 s), e.g. coldstart

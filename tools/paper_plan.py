@@ -54,12 +54,13 @@ BASELINE = None                # a commit whose tree the cold-start A/B also run
 FLAG_AB = ("--xla_gpu_experimental_enable_fusion_autotuner=false", "--xla_gpu_enable_triton_gemm=false")
 COLDSTART_VARIANTS = ";".join(([f".t{BASELINE}|"] if BASELINE else []) + [".|"] + [f".|{f}" for f in FLAG_AB])
 FLAGS_AB = ";".join(("",) + FLAG_AB)
+METHODS = ("s2p_drqv2", "drqv2")   # gpu_session.sh paper_runs's order
 COLD_TASK, COLD_SEED = "trapezoid", "3"   # issue 24's lone cold S2P run (the 458 s figure is trapezoid's, 2cac196);
                                             # seed 3: not one of issue 23's seeds 0-2, whose table it must not join
 WITH_AB = [".whl"] + ([f".t{BASELINE}"] if BASELINE else [])   # what a call with the cold-start A/B carries
 
 
-def grid(seeds: list[str], tasks: list[str], methods=("s2p_drqv2", "drqv2")) -> list[tuple[str, str, str]]:
+def grid(seeds: list[str], tasks: list[str], methods=METHODS) -> list[tuple[str, str, str]]:
     """gpu_session.sh paper_runs's order: seed outermost, then task, then method."""
     return [(s, t, m) for s in seeds for t in tasks for m in methods]
 
@@ -77,8 +78,7 @@ def fits(budget_s: float, total: int) -> int:
     return max([n for n in range(total + 1) if runs_cost_s(n) <= budget_s], default=0)
 
 
-def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str,
-         methods=("s2p_drqv2", "drqv2")) -> dict:
+def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str, methods=METHODS) -> dict:
     g = grid(seeds, tasks, methods)
     n = fits(budget_s, len(g))
     if n == 0:
@@ -98,19 +98,19 @@ def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str,
     # stops it, packs it and runs AFTER in what is left; several: the cold-start A/B in their compile window
     beside = (f' PAPER_WITH="coldstart" COLDSTART_UNTIL=eval COLDSTART_VARIANTS="{COLDSTART_VARIANTS}"'
               if n > 1 else " PAPER_STOP=1")
+    left = budget_s - runs_cost_s(n)
+    # one run with time to spare: then issue 24's cold-run figure on the same machine, one S2P run
+    # alone with an empty cache of its own, started by a later paperbg call once the planned run has
+    # ended (--only_new); the planned run's call leaves PAPER_AFTER to it
+    cold = n == 1 and left >= ALONE_S + MARGIN_S
     env = (f'COMMIT={commit} PAPER_TASKS="{" ".join(tasks)}" PAPER_SEEDS="{" ".join(seeds)}"'
-           + (f' PAPER_METHODS="{" ".join(methods)}"' if tuple(methods) != ("s2p_drqv2", "drqv2") else "")
+           + (f' PAPER_METHODS="{" ".join(methods)}"' if tuple(methods) != METHODS else "")
            + (f" PAPER_MAX={n}" if n < len(g) else "") + wave + beside
-           + f' PAPER_AFTER="{AFTER}" FLAGS_AB="{FLAGS_AB}"')
+           + f' PAPER_AFTER="{"" if cold else AFTER}" FLAGS_AB="{FLAGS_AB}"')
     pack_at = int(min(CALL_S - 30, budget_s - START_S - MARGIN_S))   # the first call packs by then
     out = {"runs": g[:n], "calls": calls, "carry": WITH_AB if n > 1 else [".whl"],
            "command": f"{env} PAPER_PACK_AT={pack_at} bash tools/gpu_session.sh paperbg"}
-    left = budget_s - runs_cost_s(n)
-    if n == 1 and left >= ALONE_S + MARGIN_S:
-        # then issue 24's cold-run figure on the same machine: one S2P run alone with an empty cache
-        # of its own, started by a later paperbg call once the planned run has ended (--only_new);
-        # the planned run's call leaves PAPER_AFTER to it
-        out["command"] = out["command"].replace(f' PAPER_AFTER="{AFTER}"', ' PAPER_AFTER=""')
+    if cold:
         out["cold_run"] = (f'COMMIT={commit} S2P_JAX_CACHE=/tmp/cold_cache PAPER_TASKS="{COLD_TASK}" PAPER_SEEDS="{COLD_SEED}" '
                            f'PAPER_METHODS="s2p_drqv2" PAPER_STOP=1 PAPER_AFTER="flagsab" FLAGS_AB="{FLAGS_AB}" '
                            f"PAPER_PACK_AT={int(min(CALL_S - 30, left - MARGIN_S))} bash tools/gpu_session.sh paperbg")
@@ -124,7 +124,7 @@ def main(argv=None) -> dict:
     p.add_argument("budget_s", type=float, help="status's budget_left_s")
     p.add_argument("--seeds", default="1 2")
     p.add_argument("--tasks", default="x_shape v_shape trapezoid")
-    p.add_argument("--methods", default="s2p_drqv2 drqv2", help="a subset, in this order (gpu_session.sh PAPER_METHODS)")
+    p.add_argument("--methods", default=" ".join(METHODS), help="a subset, in this order (gpu_session.sh PAPER_METHODS)")
     p.add_argument("--commit", help="default: this checkout's HEAD (the device copy has no .git)")
     a = p.parse_args(argv)
     if a.commit is None:
@@ -132,8 +132,8 @@ def main(argv=None) -> dict:
         git = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
         a.commit = git.stdout.strip() or "unknown"
     methods = a.methods.split()
-    if not methods or any(m not in ("s2p_drqv2", "drqv2") for m in methods):
-        p.error(f"--methods={a.methods!r}: each must be one of s2p_drqv2, drqv2")
+    if not methods or any(m not in METHODS for m in methods):
+        p.error(f"--methods={a.methods!r}: each must be one of {', '.join(METHODS)}")
     out = plan(a.budget_s, a.seeds.split(), a.tasks.split(), a.commit, methods)
     if out["command"] is None:
         refused = (f"; under about {REFUSED_UNDER_S} s a request is refused as 'too little device-machine "
