@@ -480,7 +480,8 @@ def _stub_session(tmp_path):
 def _run_section(script, env, section):
     import subprocess
     repo = os.path.join(os.path.dirname(__file__), "..")
-    subprocess.run(["bash", str(script), section], cwd=repo, env=env, check=True, capture_output=True, timeout=60)
+    return subprocess.run(["bash", str(script), section], cwd=repo, env=env, check=True, capture_output=True,
+                          text=True, timeout=60).stdout
 
 
 def test_coldstart_variants_pass_xla_flags_without_a_blank(tmp_path):
@@ -509,3 +510,18 @@ def test_flagsab_runs_the_learner_bench_under_each_item(tmp_path, flags_ab, want
     _run_section(script, env, "flagsab")
     got = sorted((tmp_path / "out").glob("flagsab_*.txt"))
     assert [f.read_text().strip() for f in got] == want
+
+
+def test_coldstart_one_by_one_runs_each_variant_alone_with_its_env(tmp_path):
+    """COLDSTART_ONE_BY_ONE=1: the next variant starts only once the one before has ended; a
+    variant's third field (NAME=VALUE pairs) is exported for it alone and names its log."""
+    script, env = _stub_session(tmp_path)
+    (tmp_path / "bin" / "python").write_text(
+        '#!/bin/bash\necho "start $(date +%s.%N) ${S2P_JAX_SERIAL_COMPILE:-none}"; sleep 0.5; echo "end $(date +%s.%N)"; exit 3\n')
+    out = tmp_path / "out"
+    printed = _run_section(script, dict(env, OUT=str(out), COLDSTART_ONE_BY_ONE="1",
+                                        COLDSTART_VARIANTS=".|;.||S2P_JAX_SERIAL_COMPILE=1"), "coldstart")
+    logs = [(out / f"coldstart{tag}.txt").read_text().split() for tag in ("", "_SERIALCOMPILE1")]
+    assert [log[2] for log in logs] == ["none", "1"]
+    assert float(logs[1][1]) >= float(logs[0][4])          # started after the first one's end
+    assert "== coldstart: rc 3" in printed and "== coldstart_SERIALCOMPILE1: rc 3" in printed   # each run's own rc

@@ -130,23 +130,27 @@ for s in $sections; do
     coldstart)  # issue 24: the paper's S2P run on x_shape with an empty compilation cache (its log: per-program
       # trace / compile s on this device), stopped after its first chunk, or COLDSTART_UNTIL=eval: killed once its
       # frame-0 eval is written (metrics.jsonl wall_seconds: the cold start to that eval); COLDSTART_WITH sections
-      # run in its compile window. COLDSTART_VARIANTS="TREE|XLA_FLAGS;..." runs several at once, side by side
-      # (default "${COLDSTART_TREE:-.}|"): TREE another source tree (a baseline commit's `git archive`, carried),
-      # XLA_FLAGS added to the environment's for that one; folder and log are named by both (coldstart_<tree><flags>,
-      # a repeated variant gets _r2, _r3: a same-call noise check)
+      # run in its compile window. COLDSTART_VARIANTS="TREE|XLA_FLAGS[|ENV];..." runs several at once, side by side
+      # (default "${COLDSTART_TREE:-.}|"), or COLDSTART_ONE_BY_ONE=1 one after another, each alone on the machine:
+      # TREE another source tree (a baseline commit's `git archive`, carried), XLA_FLAGS added to the environment's
+      # for that one, ENV blank-separated NAME=VALUE pairs exported for it (e.g. S2P_JAX_SERIAL_COMPILE=1); folder
+      # and log are named by all three (coldstart_<tree><flags><env>, a repeated variant gets _r2, _r3: a same-call
+      # noise check)
       bo=${BENCH_OUT:-$out}; IFS=';' read -ra cs_variants <<< "${COLDSTART_VARIANTS:-${COLDSTART_TREE:-.}|}"
-      cs_pids=(); cs_tags=(); declare -A seen=()
+      cs_pids=(); cs_tags=(); cs_rcs=(); declare -A seen=()
       for v in "${cs_variants[@]}"; do
-        tree=${v%%|*}; flags=${v#*|}; [ "$flags" = "$v" ] && flags=""
+        IFS='|' read -r tree flags venv <<< "$v"
         tag=$([ "$tree" != . ] && basename "$tree" | tr -d .)$(echo "$flags" | sed 's/--xla_gpu_//g; s/[^a-zA-Z0-9]//g' | cut -c1-40)
+        tag=$tag$(echo "${venv:-}" | sed 's/S2P_JAX_//g; s/[^a-zA-Z0-9]//g' | cut -c1-30)
         # seen: variants by tag (keyed "$tag." since the current tree with no flags has the empty tag)
         tag=${tag:+_$tag}; seen[$tag.]=$(( ${seen[$tag.]:-0} + 1 )); [ ${seen[$tag.]} -gt 1 ] && tag=${tag}_r${seen[$tag.]}
         cs_dir=/tmp/coldstart$tag; rm -rf "$cs_dir"; mkdir -p "$cs_dir"
-        echo "== coldstart$tag: tree $tree, XLA_FLAGS '$flags' ($(date +%T))"
+        echo "== coldstart$tag: tree $tree, XLA_FLAGS '$flags', env '${venv:-}' ($(date +%T))"
         # the environment's flags and the variant's, joined without a blank: XLA reads a value not starting
         # with "--" (" " from two empty ones) as a flag file's name and aborts
         xf=$(echo ${XLA_FLAGS:-} $flags)
         (cd "$tree" && if [ -n "$xf" ]; then export XLA_FLAGS="$xf"; else unset XLA_FLAGS; fi
+         for kv in ${venv:-}; do export "$kv"; done
          PYTHONPATH=/tmp/site:$PWD S2P_JAX_CACHE=$cs_dir/cache XLA_PYTHON_CLIENT_PREALLOCATE=false exec python -m experiments.run --task=x_shape \
           --method=s2p_drqv2 --frames=60000 --eval_every=5000 --eval_episodes=20 --logdir=$cs_dir/run --no_progress \
           --stop_after_chunks=1) > "$bo/coldstart$tag.txt" 2>&1 &
@@ -155,10 +159,15 @@ for s in $sections; do
           (while kill -0 ${cs_pids[-1]} 2>/dev/null && ! [ -s "$cs_dir/run/metrics.jsonl" ]; do sleep 1; done
            kill -9 ${cs_pids[-1]} 2>/dev/null; cp "$cs_dir/run/metrics.jsonl" "$bo/coldstart${tag}_metrics.jsonl" 2>/dev/null) &
         fi
+        if [ "${COLDSTART_ONE_BY_ONE:-0}" = 1 ]; then   # alone: this one (and its watcher) ends before the next starts
+          wait ${cs_pids[-1]}; cs_rcs+=($?); wait; fi
       done
       [ -n "${COLDSTART_WITH:-}" ] && bash tools/gpu_session.sh $COLDSTART_WITH
       for i in "${!cs_pids[@]}"; do
-        wait ${cs_pids[$i]}; echo "== coldstart${cs_tags[$i]}: rc $? ($(date +%T))"
+        if [ -n "${cs_rcs[$i]:-}" ]; then rc=${cs_rcs[$i]}; else wait ${cs_pids[$i]}; rc=$?; fi
+        echo "== coldstart${cs_tags[$i]}: rc $rc ($(date +%T))"
+        m=/tmp/coldstart${cs_tags[$i]}/run/metrics.jsonl   # a run stopped after its chunk: its eval and chunk lines
+        [ -s "$bo/coldstart${cs_tags[$i]}_metrics.jsonl" ] || cp "$m" "$bo/coldstart${cs_tags[$i]}_metrics.jsonl" 2>/dev/null
         grep -v warp "$bo/coldstart${cs_tags[$i]}.txt" | grep -v "still compiling" | tail -6
       done; wait; echo "== coldstart done ($(date +%T))" ;;
     mps)  # issue 24: MPS_K learner benches at once (S2P and DrQ-v2 alternating, 128 updates a scan, as the
