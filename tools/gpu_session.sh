@@ -131,7 +131,8 @@ for s in $sections; do
       # trace / compile s on this device), stopped after its first chunk, or COLDSTART_UNTIL=eval: killed once its
       # frame-0 eval is written (metrics.jsonl wall_seconds: the cold start to that eval); COLDSTART_WITH sections
       # run in its compile window. COLDSTART_VARIANTS="TREE|XLA_FLAGS[|ENV];..." runs several at once, side by side
-      # (default "${COLDSTART_TREE:-.}|"), or COLDSTART_ONE_BY_ONE=1 one after another, each alone on the machine:
+      # (default "${COLDSTART_TREE:-.}|"), or COLDSTART_ONE_BY_ONE=1 one after another, each alone on the machine
+      # (COLDSTART_WITH then runs after the last):
       # TREE another source tree (a baseline commit's `git archive`, carried), XLA_FLAGS added to the environment's
       # for that one, ENV blank-separated NAME=VALUE pairs exported for it (e.g. S2P_JAX_SERIAL_COMPILE=1); folder
       # and log are named by all three (coldstart_<tree><flags><env>, a repeated variant gets _r2, _r3: a same-call
