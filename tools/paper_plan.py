@@ -12,7 +12,8 @@ second command starts such a run, seed 3 with its own empty cache, once the firs
 and a third measures the 5-seed to 1-seed loop ratio where time is left),
 and the S2P update under those flags (`flagsab`) and run_chunk's compile split (`parts`) in
 the last call once they have ended;
-or, with too little for one run, the cold-start A/B (with the checkpoint bench where it
+or, with too little for one run, two lone cold starts one after another (compile threads
+against serial compiles), or with less the cold-start A/B (with the checkpoint bench where it
 fits), or, with too little for the A/B, the checkpoint bench alone. The costs are measured figures (docs/benchmarks.md, docs/learning.md):
 - one S2P run alone, cold, on an H100: 458 s (2cac196, 148 s of it to the frame-0 eval);
 - runs sharing one GPU: 269-275 s of compiles (four runs beside the cold-start A/B's three, H100,
@@ -40,6 +41,12 @@ COMPILE_S = 275               # the compiles of runs started together, the A/B b
 FRAMES_PER_RUN = 61_440       # 24 chunks of 2,560 frames
 SHARED_FPS = 205              # env frames/s of runs sharing one GPU, at least
 COLDSTART_S = 230             # the cold-start A/B alone (each variant killed at its frame-0 eval)
+LONE_AB_S = 400               # two lone cold starts one after another, each to its first chunk: threaded 136.1 s
+                              # (H200, 494761d), S2P_JAX_SERIAL_COMPILE=1 (each program compiled at its first call;
+                              # compared at chunk 1's wall_seconds) at most its traces and compiles end to end,
+                              # 41 + 199 s there; and the wheel install
+LONE_AB = ('COLDSTART_ONE_BY_ONE=1 COLDSTART_VARIANTS=".|;.||S2P_JAX_SERIAL_COMPILE=1" '
+           f"timeout {LONE_AB_S} bash tools/gpu_session.sh coldstart")
 CKPT_S = 100                  # gpu_session.sh ckpt (bench checkpoint at the paper run's replay size, 2 saves a mode)
 SEEDS_S = 330                 # gpu_session.sh seeds: the loop at 1 and 5 seeds (2cac196, H100: init ~25 s and first chunk ~95 s each)
 CALL_S = 600                  # one device command's limit
@@ -82,6 +89,8 @@ def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str, metho
     g = grid(seeds, tasks, methods)
     n = fits(budget_s, len(g))
     if n == 0:
+        if budget_s >= START_S + LONE_AB_S + MARGIN_S:   # issue 24's next A/B: do the compile threads help, alone?
+            return {"runs": [], "calls": 1, "command": LONE_AB, "carry": [".whl"]}
         ok = budget_s >= START_S + COLDSTART_S + MARGIN_S
         ckpt = budget_s >= START_S + COLDSTART_S + CKPT_S + MARGIN_S
         if not ok and budget_s >= max(REFUSED_UNDER_S, START_S + CKPT_S + MARGIN_S):   # the bench alone
@@ -147,11 +156,13 @@ def main(argv=None) -> dict:
         what = f"{len(out['runs'])} run(s), {names}; about {out['calls']} call(s)"
     elif bench_only:
         what = f"no run or cold-start A/B fits ({START_S + COLDSTART_S + MARGIN_S} s); the checkpoint bench alone"
+    elif out["command"] == LONE_AB:
+        what = "no run fits; two lone cold starts one after another, compile threads against serial compiles"
     else:
         what = "no run fits; the cold-start A/B alone" + (" and the checkpoint bench" if "ckpt" in out["command"] else "")
     print(f"{a.budget_s:.0f} s: {what}")
     print(out["command"])
-    print("carry " + json.dumps(out["carry"]) + ("" if bench_only or not BASELINE else (
+    print("carry " + json.dumps(out["carry"]) + ("" if bench_only or out["command"] == LONE_AB or not BASELINE else (
         f" (the A/B baseline tree: mkdir .t{BASELINE} && git archive {BASELINE} "
         f"mjx_envs s2p_jax experiments assets pyproject.toml | tar -x -C .t{BASELINE})")))
     if bench_only:
