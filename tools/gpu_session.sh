@@ -158,7 +158,7 @@ for s in $sections; do
         cs_pids+=($!); cs_tags+=("$tag")
         if [ "${COLDSTART_UNTIL:-chunk}" = eval ]; then  # a watcher: kill it once the frame-0 eval line is there
           (while kill -0 ${cs_pids[-1]} 2>/dev/null && ! [ -s "$cs_dir/run/metrics.jsonl" ]; do sleep 1; done
-           kill -9 ${cs_pids[-1]} 2>/dev/null; cp "$cs_dir/run/metrics.jsonl" "$bo/coldstart${tag}_metrics.jsonl" 2>/dev/null) &
+           kill -9 ${cs_pids[-1]} 2>/dev/null) &
         fi
         if [ "${COLDSTART_ONE_BY_ONE:-0}" = 1 ]; then   # alone: this one (and its watcher) ends before the next starts
           wait ${cs_pids[-1]}; cs_rcs+=($?); wait; fi
@@ -167,8 +167,8 @@ for s in $sections; do
       for i in "${!cs_pids[@]}"; do
         if [ -n "${cs_rcs[$i]:-}" ]; then rc=${cs_rcs[$i]}; else wait ${cs_pids[$i]}; rc=$?; fi
         echo "== coldstart${cs_tags[$i]}: rc $rc ($(date +%T))"
-        m=/tmp/coldstart${cs_tags[$i]}/run/metrics.jsonl   # a run stopped after its chunk: its eval and chunk lines
-        [ -s "$bo/coldstart${cs_tags[$i]}_metrics.jsonl" ] || cp "$m" "$bo/coldstart${cs_tags[$i]}_metrics.jsonl" 2>/dev/null
+        # its eval line (COLDSTART_UNTIL=eval), or its eval and chunk lines
+        cp /tmp/coldstart${cs_tags[$i]}/run/metrics.jsonl "$bo/coldstart${cs_tags[$i]}_metrics.jsonl" 2>/dev/null
         grep -v warp "$bo/coldstart${cs_tags[$i]}.txt" | grep -v "still compiling" | tail -6
       done; wait; echo "== coldstart done ($(date +%T))" ;;
     mps)  # issue 24: MPS_K learner benches at once (S2P and DrQ-v2 alternating, 128 updates a scan, as the
