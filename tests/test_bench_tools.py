@@ -378,6 +378,36 @@ def test_paper_plan_keeps_the_runs_that_fit_the_budget(capsys):
         assert paper_plan.runs_cost_s(n) <= b < paper_plan.runs_cost_s(n + 1)
 
 
+def test_paper_plan_bench_queues_issue_24s_measurements_by_priority(capsys):
+    """`paper_plan.py --bench`: with no paper run to make, the lone cold S2P run, then the seed
+    ratio, then the compile-thread A/B, each kept only where it fits what is left of the budget."""
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
+    import paper_plan
+
+    full = paper_plan.bench_plan(1800, "abc")
+    assert len(full) == 3 and full[1:] == [paper_plan.SEEDS, paper_plan.LONE_AB]
+    assert "S2P_JAX_CACHE=/tmp/cold_cache" in full[0] and 'PAPER_SEEDS="3"' in full[0] and "COMMIT=abc" in full[0]
+    assert 'PAPER_AFTER=""' in full[0] and "PAPER_PACK_AT=570" in full[0]   # the next call follows it
+    assert paper_plan.bench_plan(1300, "abc")[1:] == [paper_plan.SEEDS]
+    alone = paper_plan.bench_plan(800, "abc")
+    assert len(alone) == 1 and 'PAPER_AFTER="flagsab"' in alone[0] and "PAPER_PACK_AT=495" in alone[0]
+    assert paper_plan.bench_plan(700, "abc") == [paper_plan.SEEDS]          # no cold run: the ratio
+    assert paper_plan.bench_plan(paper_plan.BENCH_MIN_S - 1, "abc") == []
+    costs = {paper_plan.SEEDS: paper_plan.SEEDS_S, paper_plan.LONE_AB: paper_plan.LONE_AB_S}
+    for b in range(600, 2000, 25):   # every queue fits the budget it was planned for
+        cmds = paper_plan.bench_plan(b, "abc")
+        spent = sum(costs.get(c, paper_plan.ALONE_S) + paper_plan.MARGIN_S for c in cmds)
+        assert not cmds or paper_plan.START_S + spent <= b
+    capsys.readouterr()
+    assert paper_plan.main(["1800", "--bench", "--commit", "abc"])["commands"] == full
+    out = capsys.readouterr().out
+    assert "3 call(s)" in out and out.strip().splitlines()[1:] == full
+    assert paper_plan.main(["500", "--bench"])["commands"] == []
+    assert "too little" in capsys.readouterr().out
+
+
 def test_program_ops_are_counted_by_source_file():
     """`experiments.bench programs`: every StableHLO op counted once, under the file whose
     line emitted it (MJX's stages as `mjx:<file>`)."""

@@ -1,6 +1,7 @@
-"""What of issue 23's paper-reward runs fits the device time left, as the first device command.
+"""What of issue 23's paper-reward runs (or, with --bench, of issue 24's measurements) fits the device time left.
 
     python tools/paper_plan.py BUDGET_LEFT_S [--seeds "1 2"] [--tasks x_shape] [--methods drqv2] [--commit HASH (default HEAD)]
+    python tools/paper_plan.py BUDGET_LEFT_S --bench     # no paper run: issue 24's measurements alone
 
 A run's replay (2.0 GB) cannot leave the device machine, so a run must finish within the
 lease it starts in: the plan keeps the first N runs of gpu_session.sh's grid (seed outermost,
@@ -120,12 +121,40 @@ def plan(budget_s: float, seeds: list[str], tasks: list[str], commit: str, metho
     out = {"runs": g[:n], "calls": calls, "carry": WITH_AB if n > 1 else [".whl"],
            "command": f"{env} PAPER_PACK_AT={pack_at} bash tools/gpu_session.sh paperbg"}
     if cold:
-        out["cold_run"] = (f'COMMIT={commit} S2P_JAX_CACHE=/tmp/cold_cache PAPER_TASKS="{COLD_TASK}" PAPER_SEEDS="{COLD_SEED}" '
-                           f'PAPER_METHODS="s2p_drqv2" PAPER_STOP=1 PAPER_AFTER="flagsab" FLAGS_AB="{FLAGS_AB}" '
-                           f"PAPER_PACK_AT={int(min(CALL_S - 30, left - MARGIN_S))} bash tools/gpu_session.sh paperbg")
+        out["cold_run"] = cold_run(commit, left, "flagsab")
         if left - ALONE_S - MARGIN_S >= SEEDS_S + MARGIN_S:   # issue 24's 5-seed / 1-seed loop ratio, measured again
-            out["then"] = f"SEEDS_END={SEEDS_S} bash tools/gpu_session.sh seeds"
+            out["then"] = SEEDS
     return out
+
+
+SEEDS = f"SEEDS_END={SEEDS_S} bash tools/gpu_session.sh seeds"
+
+
+def cold_run(commit: str, left_s: float, after: str) -> str:
+    """Issue 24's lone cold S2P run (seed 3, its own empty compilation cache), packed within `left_s`."""
+    return (f'COMMIT={commit} S2P_JAX_CACHE=/tmp/cold_cache PAPER_TASKS="{COLD_TASK}" PAPER_SEEDS="{COLD_SEED}" '
+            f'PAPER_METHODS="s2p_drqv2" PAPER_STOP=1 PAPER_AFTER="{after}" FLAGS_AB="{FLAGS_AB}" '
+            f"PAPER_PACK_AT={int(min(CALL_S - 30, left_s - MARGIN_S))} bash tools/gpu_session.sh paperbg")
+
+
+def bench_plan(budget_s: float, commit: str) -> list[str]:
+    """Issue 24's device measurements with no paper run, one command a call on one warm machine, in
+    this order, each kept where it fits what is left: the lone cold S2P run (point 1's run.json), the
+    5-seed / 1-seed loop ratio (point 2), the compile-thread A/B (two lone cold starts)."""
+    left = budget_s - START_S
+    steps = [("cold", ALONE_S), ("seeds", SEEDS_S), ("lone_ab", LONE_AB_S)]
+    kept = []
+    for name, cost in steps:
+        if cost + MARGIN_S <= left:
+            kept.append(name)
+            left -= cost + MARGIN_S
+    # the cold run's call returns once the run ends; it runs the update flag A/B after it (until
+    # PAPER_PACK_AT, a cap) only where nothing follows
+    return [cold_run(commit, budget_s - START_S, "flagsab" if len(kept) == 1 else "") if name == "cold"
+            else SEEDS if name == "seeds" else LONE_AB for name in kept]
+
+
+BENCH_MIN_S = START_S + min(SEEDS_S, LONE_AB_S, ALONE_S) + MARGIN_S   # the least that bench_plan fills
 
 
 def main(argv=None) -> dict:
@@ -135,11 +164,21 @@ def main(argv=None) -> dict:
     p.add_argument("--tasks", default="x_shape v_shape trapezoid")
     p.add_argument("--methods", default=" ".join(METHODS), help="a subset, in this order (gpu_session.sh PAPER_METHODS)")
     p.add_argument("--commit", help="default: this checkout's HEAD (the device copy has no .git)")
+    p.add_argument("--bench", action="store_true",
+                   help="no paper run: issue 24's lone cold S2P run, seed ratio and compile-thread A/B, as fit")
     a = p.parse_args(argv)
     if a.commit is None:
         here = os.path.dirname(os.path.abspath(__file__))
         git = subprocess.run(["git", "-C", here, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
         a.commit = git.stdout.strip() or "unknown"
+    if a.bench:
+        cmds = bench_plan(a.budget_s, a.commit)
+        print(f"{a.budget_s:.0f} s: {len(cmds)} call(s) of issue 24's measurements on one warm machine, "
+              "each within 30 s of the previous reply; carry [\".whl\"]" if cmds else
+              f"{a.budget_s:.0f} s: too little for a start and the seed-ratio bench ({BENCH_MIN_S} s)")
+        for c in cmds:
+            print(c)
+        return {"runs": [], "commands": cmds, "carry": [".whl"]}
     methods = a.methods.split()
     if not methods or any(m not in METHODS for m in methods):
         p.error(f"--methods={a.methods!r}: each must be one of {', '.join(METHODS)}")
