@@ -175,7 +175,7 @@ def main(argv=None) -> dict:
         cmds = bench_plan(a.budget_s, a.commit)
         print(f"{a.budget_s:.0f} s: {len(cmds)} call(s) of issue 24's measurements on one warm machine, "
               "each within 30 s of the previous reply; carry [\".whl\"]" if cmds else
-              f"{a.budget_s:.0f} s: too little for a start and the shortest of them ({BENCH_MIN_S} s)")
+              f"{a.budget_s:.0f} s: too little for a start and the shortest of issue 24's measurements ({BENCH_MIN_S} s)")
         for c in cmds:
             print(c)
         return {"runs": [], "commands": cmds, "carry": [".whl"]}
