@@ -25,7 +25,6 @@ from __future__ import annotations
 import mjx_envs  # noqa: F401  (XLA flags before jax)
 
 import dataclasses
-import functools
 import json
 import math
 import os
@@ -167,34 +166,8 @@ class Built:
     compiled: dict = dataclasses.field(default_factory=dict)   # name -> AOT executable (precompile)
 
     def fn(self, name: str):
-        """The compiled executable of `init` / `evaluate` / `run_chunk` if precompiled, else the
-        jit; a program still compiling in the background (precompile's `evaluate`) is waited for."""
-        exe = self.compiled.get(name, getattr(self, name))
-        if isinstance(exe, _Background):
-            exe = self.compiled[name] = exe.result()
-        return exe
-
-    def ready(self, name: str) -> bool:
-        """Whether calling `fn(name)` starts at once (False while it compiles in the background)."""
-        exe = self.compiled.get(name)
-        return not isinstance(exe, _Background) or exe.future.done()
-
-
-@dataclasses.dataclass
-class _Background:
-    """A program precompile left compiling in a thread: its future of (executable, seconds)."""
-
-    future: Any
-    name: str
-    log: Callable[[str], None]
-
-    def result(self):
-        t = time.time()
-        exe, seconds = self.future.result()
-        waited = time.time() - t
-        self.log(f"  {self.name} compiled in {seconds:.1f} s beside training"
-                 + (f" (its first call waited {waited:.1f} s for it)" if waited >= 0.1 else ""))
-        return exe
+        """The compiled executable of `init` / `evaluate` / `run_chunk` if precompiled, else the jit."""
+        return self.compiled.get(name, getattr(self, name))
 
 
 _BUILT: dict[tuple, Built] = {}
@@ -290,20 +263,15 @@ def lowerings(b: Built, cfg: RunConfig) -> dict[str, Callable]:
 
 
 def precompile(b: Built, cfg: RunConfig, log: Callable[[str], None] | None = None) -> None:
-    """Compile run_chunk and init at the same time, in threads, and evaluate after them, in the
-    background: this returns once run_chunk and init are compiled.
+    """Compile init, evaluate and run_chunk at the same time, in threads.
 
     The three are independent given the state's shapes (jax.eval_shape), and
     each carries the MJX physics and the renderer; compiled one after the other
     they were most of a run's start-up. Tracing stays serial (Python); each XLA
-    compile starts as soon as its program is traced, run_chunk (the longest) first.
-    evaluate's compile waits for run_chunk's (compiled side by side, each took about
-    twice as long as alone on a GPU, docs/benchmarks.md) and then runs while training
-    does; `train` holds back the lines of the evals it is not ready for (on a copy of
-    the agent at each eval point) until it is. Single-device only (sharded programs
-    compile lazily); S2P_JAX_SERIAL_COMPILE=1 turns it off. Memoised in `b.compiled`.
-    `log` (default: stderr) gets the compile notice: what the silent minutes are, then
-    how long they took.
+    compile starts as soon as its program is traced, the longest (run_chunk)
+    first, so the later traces overlap it. Single-device only (sharded programs compile lazily);
+    S2P_JAX_SERIAL_COMPILE=1 turns it off. Memoised in `b.compiled`. `log` (default:
+    stderr) gets the compile notice: what the silent minutes are, then how long they took.
     """
     if b.compiled or b.shardings is not None or os.environ.get("S2P_JAX_SERIAL_COMPILE") == "1":
         return
@@ -311,39 +279,24 @@ def precompile(b: Built, cfg: RunConfig, log: Callable[[str], None] | None = Non
     log = stderr_log if log is None else log
     t0 = time.time()
     guess = _COLD_COMPILE["cpu" if jax.default_backend() == "cpu" else "gpu"]
-    log(f"tracing and compiling the training programs (run_chunk, init; then evaluate, beside training): "
-        f"{guess} on a first run; cached in {compile_cache.cache_dir()}, a rerun of this config loads them in seconds")
+    log(f"tracing and compiling the training programs (init, evaluate, run_chunk): {guess} on a "
+        f"first run; cached in {compile_cache.cache_dir()}, a rerun of this config loads them in seconds")
     lower, traced, futures = lowerings(b, cfg), {}, {}
-    pool = ThreadPoolExecutor(len(lower))
-    for name in sorted(lower, key=lambda k: _COMPILE_ORDER.index(k) if k in _COMPILE_ORDER else len(_COMPILE_ORDER)):
-        t = time.time()
-        low = lower[name]()
-        traced[name] = time.time() - t
-        if name in _BACKGROUND:
-            futures[name] = pool.submit(_compile_after, futures["run_chunk"], low)
-        else:
+    with ThreadPoolExecutor(len(lower)) as pool:
+        for name in sorted(lower, key=lambda k: _COMPILE_ORDER.index(k) if k in _COMPILE_ORDER else len(_COMPILE_ORDER)):
+            t = time.time()
+            low = lower[name]()
+            traced[name] = time.time() - t
             futures[name] = pool.submit(_timed_compile, low)
-    pool.shutdown(wait=False)            # the background compile goes on; its thread ends with it
-    first = {k: f for k, f in futures.items() if k not in _BACKGROUND}
-    _report_compile(first, t0, log)
-    done = {k: f.result() for k, f in first.items()}
+        _report_compile(futures, t0, log)
+        done = {k: f.result() for k, f in futures.items()}
     b.compiled.update({k: exe for k, (exe, _) in done.items()})
-    b.compiled.update({k: _Background(futures[k], k, log) for k in _BACKGROUND})
-    log("  per program, trace / compile s: " + ", ".join(
-        f"{k} {traced[k]:.1f} / " + (f"{done[k][1]:.1f}" if k in done else "(compiling beside training)")
-        for k in lower))
+    log("  per program, trace / compile s (compiles overlap): " + ", ".join(
+        f"{k} {traced[k]:.1f} / {done[k][1]:.1f}" for k in lower))
 
 
-# run_chunk first, the longest (docs/benchmarks.md: run_chunk, then evaluate, then init, on CPU and
-# GPU); evaluate compiles once run_chunk has, beside the first chunks
-_COMPILE_ORDER = ("run_chunk", "init", "evaluate")
-_BACKGROUND = ("evaluate",)
-
-
-def _compile_after(first, lowered):
-    """`_timed_compile(lowered)` once the future `first` is done (whatever its outcome)."""
-    first.exception()
-    return _timed_compile(lowered)
+# Longest compile first (docs/benchmarks.md: run_chunk, then evaluate, then init, on CPU and GPU)
+_COMPILE_ORDER = ("run_chunk", "evaluate", "init")
 
 
 def _timed_compile(lowered):
@@ -387,10 +340,6 @@ def nonfinite_streaks(streaks: list[int], updates, nonfinite) -> list[int]:
 
 def _due(every: int, frames: int, prev: int) -> bool:
     return frames // every > prev // every
-
-
-# A copy of the agent for an eval that waits (the next chunk donates the state's buffers).
-_copy_tree = jax.jit(lambda tree: jax.tree.map(jnp.copy, tree))
 
 
 def _scalar(x):
@@ -597,8 +546,8 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
         ckpt = ckpt_lib.Checkpointer(ckpt_dir)
         state = train_lib.place(state, b.shardings)
 
-        def evaluate(c: int, agent) -> dict:
-            m, video = b.fn("evaluate")(agent, train_lib.eval_keys(cfg.seed, cfg.num_seeds, c))
+        def evaluate(c: int) -> dict:
+            m, video = b.fn("evaluate")(state.seeds.agent, train_lib.eval_keys(cfg.seed, cfg.num_seeds, c))
             m = jax.tree.map(np.asarray, m)
             frames = c * b.frames_per_chunk
             videos = cfg.train.videos
@@ -631,63 +580,19 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
                 progress({"chunk": c, "total_chunks": n_chunks, "frames": c * b.frames_per_chunk,
                           "total_frames": n_chunks * b.frames_per_chunk, "fps": fps, "lines": lines})
 
-        # Chunks whose lines wait for evaluate's background compile (precompile), in chunk order:
-        # (chunk, the agent to evaluate (a copy: the next chunk donates the state) or None, fps,
-        # lines(eval metrics or None)). Written once it is compiled; a checkpoint has all its lines.
-        held = []
-
-        def hold(c: int, due_eval: bool, fps, make_lines) -> None:
-            agent = None
-            if due_eval:
-                agent = state.seeds.agent if not held and b.ready("evaluate") else _copy_tree(state.seeds.agent)
-            held.append((c, agent, fps, make_lines))
-            settle(block=False)
-
-        def settle(block: bool) -> None:
-            while held and (block or b.ready("evaluate")):
-                c, agent, fps, make_lines = held.pop(0)
-                lines = make_lines(evaluate(c, agent) if agent is not None else None)
-                write(lines)
-                report(c, lines, fps)
-
-        def eval0_lines(m) -> list[dict]:
-            return [{"frames": 0, "env_frames": 0, "seed": s, "chunk": 0, "train_return": None,
-                     "eval_success": _scalar(m["eval_success"][i]), "eval_return": _scalar(m["eval_return"][i]),
-                     **{k: _scalar(v[i]) for k, v in m.items() if k not in ("eval_success", "eval_return")},
-                     "fps": None, "wall_seconds": round(time.time() - t_start, 1)}
-                    for i, s in enumerate(seeds)]
-
-        def chunk_lines(c: int, m, dt: float, fps: float, ev) -> list[dict]:
-            frames, lines = c * b.frames_per_chunk, []
-            for i, s in enumerate(seeds):
-                line = {"frames": frames, "env_frames": int(m["env_frames"][i]), "seed": s, "chunk": c,
-                        "train_return": _scalar(m["train_return"][i]) if m["train_episodes"][i] else None,
-                        "train_success": _scalar(m["train_success"][i]) if m["train_episodes"][i] else None,
-                        "train_episodes": int(m["train_episodes"][i]),
-                        "train_blowups": int(m["train_blowups"][i]),
-                        "eval_success": _scalar(ev["eval_success"][i]) if ev else None,
-                        "eval_return": _scalar(ev["eval_return"][i]) if ev else None,
-                        **{k: _scalar(v[i]) for k, v in (ev or {}).items()
-                           if k not in ("eval_success", "eval_return")},
-                        **({"dr_strength": round(float(dr_strength(cfg, frames)), 6)}
-                           if cfg.env.domain_randomization else {}),
-                        "fps": round(fps, 2), "chunk_seconds": round(dt, 3),
-                        "wall_seconds": round(time.time() - t_start, 1)}
-                updated = bool(m["updates"][i])      # learner metrics are None before the first update
-                for k in ("train_reward", "updates", *sorted(set(m) - CHUNK_KEYS)):
-                    line[k] = _scalar(m[k][i]) if updated or k in ("train_reward", "updates") else None
-                line["nonfinite_updates"] = int(m["nonfinite_updates"][i])   # NaN/inf losses: null above
-                lines.append(line)
-            return lines
-
         try:
-            # a fresh start, or a checkpoint 0 saved while its eval waited for evaluate's compile
-            if chunk == 0 and n_lines == 0:
-                hold(0, True, None, eval0_lines)
-                if restored is None:
-                    save(0)
+            if restored is None:       # a fresh start (a restored checkpoint 0 has its eval lines)
+                m = evaluate(0)
+                lines = [{"frames": 0, "env_frames": 0, "seed": s, "chunk": 0, "train_return": None,
+                          "eval_success": _scalar(m["eval_success"][i]), "eval_return": _scalar(m["eval_return"][i]),
+                          **{k: _scalar(v[i]) for k, v in m.items() if k not in ("eval_success", "eval_return")},
+                          "fps": None, "wall_seconds": round(time.time() - t_start, 1)}
+                         for i, s in enumerate(seeds)]
+                write(lines)
+                save(0)
+                report(0, lines, None)
             done_here = 0
-            streaks, diverged, ckpt_due = [0] * len(seeds), (), False
+            streaks, diverged = [0] * len(seeds), ()
             while chunk < n_chunks and stop.signum is None:
                 t0 = time.time()
                 state, m = b.fn("run_chunk")(state)
@@ -698,19 +603,36 @@ def train(cfg: RunConfig, progress: Callable[[dict], None] | None = None, *, res
                 frames = chunk * b.frames_per_chunk
                 fps = b.frames_per_chunk * cfg.num_seeds / dt
                 due_eval = chunk == n_chunks or _due(cfg.train.eval_every, frames, frames - b.frames_per_chunk)
-                hold(chunk, due_eval, fps, functools.partial(chunk_lines, chunk, m, dt, fps))
+                ev = evaluate(chunk) if due_eval else None
+                lines = []
+                for i, s in enumerate(seeds):
+                    line = {"frames": frames, "env_frames": int(m["env_frames"][i]), "seed": s, "chunk": chunk,
+                            "train_return": _scalar(m["train_return"][i]) if m["train_episodes"][i] else None,
+                            "train_success": _scalar(m["train_success"][i]) if m["train_episodes"][i] else None,
+                            "train_episodes": int(m["train_episodes"][i]),
+                            "train_blowups": int(m["train_blowups"][i]),
+                            "eval_success": _scalar(ev["eval_success"][i]) if ev else None,
+                            "eval_return": _scalar(ev["eval_return"][i]) if ev else None,
+                            **{k: _scalar(v[i]) for k, v in (ev or {}).items()
+                               if k not in ("eval_success", "eval_return")},
+                            **({"dr_strength": round(float(dr_strength(cfg, frames)), 6)}
+                               if cfg.env.domain_randomization else {}),
+                            "fps": round(fps, 2), "chunk_seconds": round(dt, 3),
+                            "wall_seconds": round(time.time() - t_start, 1)}
+                    updated = bool(m["updates"][i])      # learner metrics are None before the first update
+                    for k in ("train_reward", "updates", *sorted(set(m) - CHUNK_KEYS)):
+                        line[k] = _scalar(m[k][i]) if updated or k in ("train_reward", "updates") else None
+                    line["nonfinite_updates"] = int(m["nonfinite_updates"][i])   # NaN/inf losses: null above
+                    lines.append(line)
+                write(lines)
                 streaks = nonfinite_streaks(streaks, m["updates"], m["nonfinite_updates"])
                 diverged = tuple(s for s, k in zip(seeds, streaks)
                                  if max_nonfinite_chunks and k >= max_nonfinite_chunks)
                 stopping = stop.signum is not None or bool(diverged) or (stop_after_chunks is not None
                                                                          and done_here >= stop_after_chunks)
-                # a checkpoint due while lines are held waits for the chunk after evaluate's compile
-                # (a checkpoint needs all its lines); the last one and a stop's wait for the compile
-                ckpt_due = ckpt_due or _due(cfg.train.checkpoint_every, frames, frames - b.frames_per_chunk)
-                if chunk == n_chunks or stopping or (ckpt_due and not held):
-                    settle(block=True)
+                if chunk == n_chunks or stopping or _due(cfg.train.checkpoint_every, frames, frames - b.frames_per_chunk):
                     save(chunk)
-                    ckpt_due = False
+                report(chunk, lines, fps)
                 if stopping:
                     break
         finally:

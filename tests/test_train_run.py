@@ -87,63 +87,6 @@ def test_resume_continues_exactly(runs):
     else:            # S2P_JAX_SERIAL_COMPILE=1: the lazily jitted chunk compiled once
         assert b.run_chunk._cache_size() == 1
 
-def _evaluate_compiling(b, monkeypatch):
-    """Put `evaluate` back to compiling in the background (as precompile leaves it): a future
-    that the test completes; returns (future, the real executable)."""
-    from concurrent.futures import Future
-    exe, fut = b.fn("evaluate"), Future()
-    monkeypatch.setitem(b.compiled, "evaluate", training._Background(fut, "evaluate", lambda msg: None))
-    return fut, exe
-
-
-def test_evals_wait_for_a_background_compile_and_lines_stay_the_same(runs, tmp_path, monkeypatch):
-    """While evaluate compiles, the chunks run on: the eval points' agents are copied, their lines
-    (and those after them) held and checkpoints put off; the last chunk waits for the compile.
-    The lines are those of a run that evaluated at once."""
-    import threading
-    d = tmp_path / "held"
-    cfg, _ = run.resolve(TINY + [f"--logdir={d}"])
-    b = run.build(cfg)
-    fut, exe = _evaluate_compiling(b, monkeypatch)
-    real_chunk, written, steps = b.fn("run_chunk"), [], []
-    def ckpts():   # steps saved or being saved (orbax writes `<step>.orbax-checkpoint-tmp...` first)
-        return sorted({int(s.split(".")[0]) for s in os.listdir(d / "checkpoints") if s.split(".")[0].isdigit()})
-
-    def chunk(state):
-        written.append(len(_lines(d)) if (d / "metrics.jsonl").exists() else 0)
-        steps.append(ckpts())
-        if len(written) == 4:    # compiled during the last chunk: its end waits for it
-            threading.Timer(0.3, fut.set_result, [(exe, 0.0)]).start()
-        return real_chunk(state)
-
-    monkeypatch.setitem(b.compiled, "run_chunk", chunk)
-    training.train(cfg)
-    assert written == [0, 0, 0, 0]                       # eval 0 and chunks 1-3 were held
-    assert all(s in ([], [0]) for s in steps)            # checkpoint 2 (all its lines held) put off
-    assert _stable(_lines(d)) == _stable(_lines(runs["full"]))
-    assert ckpts() == [0, 4]
-
-
-def test_a_crash_while_eval_0_waits_leaves_checkpoint_0_that_resumes(runs, tmp_path, monkeypatch):
-    """Checkpoint 0 is saved before eval 0's line when evaluate is still compiling (metrics_lines
-    0); a run that dies then resumes from it, evaluates frame 0 and ends like an uninterrupted run."""
-    d = tmp_path / "crashed"
-    cfg, _ = run.resolve(TINY + [f"--logdir={d}"])
-    b = run.build(cfg)
-    with monkeypatch.context() as mp:
-        _evaluate_compiling(b, mp)
-
-        def crash(state):
-            raise RuntimeError("simulated crash in chunk 1")
-        mp.setitem(b.compiled, "run_chunk", crash)
-        with pytest.raises(RuntimeError, match="simulated crash"):
-            training.train(cfg)
-    assert not (d / "metrics.jsonl").exists() or _lines(d) == []
-    assert rundir.checkpoint_meta(str(d))["metrics_lines"] == 0
-    run.main(["--resume", f"--logdir={d}", "--no_progress"])
-    assert _stable(_lines(d)) == _stable(_lines(runs["full"]))
-
-
 
 def test_a_run_with_an_older_flat_config_json_resumes_exactly(runs, tmp_path):
     """config.json is the nested tree now; a run saved with the flat "run" of older code (and
@@ -385,9 +328,7 @@ def test_two_seeds_train_on_the_real_env_through_evals_and_checkpoints(tmp_path)
     evals = [x for x in lines if x["eval_success"] is not None]
     assert {x["frames"] for x in evals} == {0, 80, 160} and {x["seed"] for x in evals} == {0, 1}
     assert all(isinstance(x["critic_loss"], float) for x in lines if x["frames"] == 160)
-    # checkpoint 2, or a later one when evaluate was still compiling in the background at chunk 2
-    ckpts = sorted(int(s) for s in os.listdir(os.path.join(d, "checkpoints")) if s.isdigit())
-    assert ckpts[-1] == 4 and len(ckpts) == 2
+    assert [s for s in sorted(os.listdir(os.path.join(d, "checkpoints"))) if s.isdigit()] == ["2", "4"]
     videos = sorted(os.listdir(os.path.join(d, "videos")))
     assert "eval_00000000_seed0.gif" in videos and "3rd_person_00000000_seed0.gif" in videos
 
