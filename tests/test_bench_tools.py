@@ -350,7 +350,7 @@ def test_paper_plan_keeps_the_runs_that_fit_the_budget(capsys):
     assert "PAPER_STOP=1" in one["command"] and "coldstart" not in one["command"]   # alone: issue 24's cold run
     assert "bash tools/gpu_session.sh coldstart" in paper_plan.plan(554, ["1"], ["x_shape"], "abc")["command"]
     assert "COLDSTART_ONE_BY_ONE" not in paper_plan.plan(554, ["1"], ["x_shape"], "abc")["command"]   # the flag A/B
-    lone = paper_plan.plan(740, ["1"], ["x_shape"], "abc")      # no run, but two lone cold starts fit
+    lone = paper_plan.plan(706, ["1"], ["x_shape"], "abc")      # no run (707 s), but two lone cold starts (705 s)
     assert lone["runs"] == [] and "COLDSTART_ONE_BY_ONE=1" in lone["command"] and lone["carry"] == [".whl"]
     assert '.||S2P_JAX_SERIAL_COMPILE=1"' in lone["command"]
     assert "COLDSTART_UNTIL" not in lone["command"]   # to chunk 1: a serial run compiles run_chunk after its eval

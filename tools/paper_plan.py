@@ -16,7 +16,8 @@ the last call once they have ended;
 or, with too little for one run, two lone cold starts one after another (compile threads
 against serial compiles), or with less the cold-start A/B (with the checkpoint bench where it
 fits), or, with too little for the A/B, the checkpoint bench alone. The costs are measured figures (docs/benchmarks.md, docs/learning.md):
-- one S2P run alone, cold, on an H100: 458 s (2cac196, 148 s of it to the frame-0 eval);
+- one S2P run alone, cold, on an H100: 386.1 s (623b585, 86 s of it to `compiled`; its call on a
+  warm machine 401.6 s); 458 s at 2cac196;
 - runs sharing one GPU: 269-275 s of compiles (four runs beside the cold-start A/B's three, H100,
   bbd09b0), then at least 205 env frames/s in all (an H100's S2P run alone: 61,440 frames in
   300 s of chunks; six runs sharing an H200 made 234, four sharing an H100 233);
@@ -37,7 +38,7 @@ import subprocess
 START_S = 265                 # a machine start that succeeds, out of the budget (167 s H100 2026-12-23, 262 s H200 2026-12-24)
 FAILED_START_S = 90           # one that fails
 MARGIN_S = 40                 # the calls' transfers, packing and warm-window gaps
-ALONE_S = 458                 # one cold S2P run alone, H100
+ALONE_S = 402                 # one cold S2P run alone, H100: its call on a warm machine 401.6 s (run 386.1 s, 623b585)
 COMPILE_S = 275               # the compiles of runs started together, the A/B beside them
 FRAMES_PER_RUN = 61_440       # 24 chunks of 2,560 frames
 SHARED_FPS = 205              # env frames/s of runs sharing one GPU, at least
@@ -49,7 +50,7 @@ LONE_AB_S = 400               # two lone cold starts one after another, each to 
 LONE_AB = ('COLDSTART_ONE_BY_ONE=1 COLDSTART_VARIANTS=".|;.||S2P_JAX_SERIAL_COMPILE=1" '
            f"timeout {LONE_AB_S} bash tools/gpu_session.sh coldstart")
 CKPT_S = 100                  # gpu_session.sh ckpt (bench checkpoint at the paper run's replay size, 2 saves a mode)
-SEEDS_S = 330                 # gpu_session.sh seeds: the loop at 1 and 5 seeds (2cac196, H100: init ~25 s and first chunk ~95 s each)
+SEEDS_S = 330                 # gpu_session.sh seeds: the loop at 1 and 5 seeds (its call 243.9 s with the wheel install, H100, 623b585)
 CALL_S = 600                  # one device command's limit
 REFUSED_UNDER_S = 300         # answered "too little ... to start another" at 254 s and 299 s (twice) left, 90 s each
 AFTER = "flagsab parts"       # the last call's sections once the runs have ended (gpu_session.sh PAPER_AFTER)
@@ -63,7 +64,7 @@ FLAG_AB = ("--xla_gpu_experimental_enable_fusion_autotuner=false", "--xla_gpu_en
 COLDSTART_VARIANTS = ";".join(([f".t{BASELINE}|"] if BASELINE else []) + [".|"] + [f".|{f}" for f in FLAG_AB])
 FLAGS_AB = ";".join(("",) + FLAG_AB)
 METHODS = ("s2p_drqv2", "drqv2")   # gpu_session.sh paper_runs's order
-COLD_TASK, COLD_SEED = "trapezoid", "3"   # issue 24's lone cold S2P run (the 458 s figure is trapezoid's, 2cac196);
+COLD_TASK, COLD_SEED = "trapezoid", "3"   # issue 24's lone cold S2P run (386.1 s at 623b585, 458 s at 2cac196);
                                             # seed 3: not one of issue 23's seeds 0-2, whose table it must not join
 WITH_AB = [".whl"] + ([f".t{BASELINE}"] if BASELINE else [])   # what a call with the cold-start A/B carries
 
