@@ -17,8 +17,8 @@ or, with too little for one run, two lone cold starts one after another (compile
 against serial compiles), or with less the cold-start A/B (with the checkpoint bench where it
 fits), or, with too little for the A/B, the checkpoint bench alone. The costs are measured figures (docs/benchmarks.md, docs/learning.md):
 - one S2P run alone, cold, on an H100: 386.1 s (623b585, 86 s of it to `compiled`; its call on a
-  warm machine 401.6 s; as a fresh machine's first call, 394.1 s of run filled the 600 s limit,
-  the wheel install and set-up before it); 458 s at 2cac196;
+  warm machine 401.6 s; as a fresh machine's first call, with 394.1 s of run in it, the call
+  reached its 600 s limit); 458 s at 2cac196;
 - runs sharing one GPU: 269-275 s of compiles (four runs beside the cold-start A/B's three, H100,
   bbd09b0), then at least 205 env frames/s in all (an H100's S2P run alone: 61,440 frames in
   300 s of chunks; six runs sharing an H200 made 234, four sharing an H100 233);
